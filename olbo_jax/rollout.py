@@ -1,0 +1,103 @@
+"""Real MJX rollouts with Ornstein-Uhlenbeck exploration noise (appendix E.4.1).
+
+``collect`` runs ``N`` episodes of ``T`` steps in parallel, all inside one ``lax.scan`` (no host round
+trip per step), and returns a :class:`Transition` pytree with leaves ``[N, T, ...]``.
+
+The OU process. rllab's ``OUStrategy`` takes an Euler step of length 1,
+``x <- x + theta (mu - x) + sigma eps``, whose stationary std is ``sigma / sqrt(2 theta - theta^2)``
+(0.57 for the paper's theta = 0.15, sigma = 0.3), not the process's ``sigma / sqrt(2 theta)`` (0.55).
+We use the exact discretisation of the continuous process over one env step,
+``x <- e^-theta x + sigma sqrt((1 - e^-2theta) / (2 theta)) eps``: the same time constant, and the
+stationary std the paper's parameters name. Each episode has its own OU state, starting at 0.
+"""
+
+from __future__ import annotations
+
+from typing import Any, Callable, NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+PyTree = Any
+# policy_fn(params, obs [N, obs_dim], key) -> action [N, act_dim]
+PolicyFn = Callable[[PyTree, jax.Array, jax.Array], jax.Array]
+
+
+class Transition(NamedTuple):
+    """A batch of transitions; leaves ``[..., dim]`` with any leading axes (``[N, T]`` from ``collect``).
+
+    ``done`` is 1.0 at an episode's last step (a time limit: the state after it is not terminal).
+    """
+
+    obs: jax.Array  # [..., obs_dim]
+    action: jax.Array  # [..., act_dim], the action executed (policy action + noise, clipped to [-1, 1])
+    reward: jax.Array  # [...]
+    next_obs: jax.Array  # [..., obs_dim]
+    done: jax.Array  # [...]
+
+
+def flatten(transitions: Transition) -> Transition:
+    """``[N, T, ...]`` -> ``[N * T, ...]``, the layout the replay buffer stores."""
+    return jax.tree_util.tree_map(lambda x: x.reshape((-1,) + x.shape[2:]), transitions)
+
+
+def ou_init(num_episodes: int, action_size: int) -> jax.Array:
+    """``[N, act_dim]`` zeros: every episode's OU state starts at the mean."""
+    return jnp.zeros((num_episodes, action_size))
+
+
+def ou_step(x: jax.Array, key: jax.Array, theta: jax.Array, sigma: jax.Array) -> jax.Array:
+    """One exact unit-time step of ``dx = -theta x dt + sigma dW``; ``x`` is ``[..., act_dim]``.
+
+    Stationary std ``sigma / sqrt(2 theta)``; ``theta`` and ``sigma`` may be traced (swept).
+    """
+    decay = jnp.exp(-theta)
+    scale = sigma * jnp.sqrt((1.0 - jnp.exp(-2.0 * theta)) / (2.0 * theta))
+    return decay * x + scale * jax.random.normal(key, x.shape, x.dtype)
+
+
+def collect(
+    env,
+    policy_fn: PolicyFn,
+    params: PyTree,
+    key: jax.Array,
+    *,
+    num_episodes: int,
+    episode_length: int | None = None,
+    ou_theta: float | jax.Array = 0.15,
+    ou_sigma: float | jax.Array = 0.3,
+) -> Transition:
+    """``num_episodes`` real episodes of ``episode_length`` steps (default ``env.episode_length``).
+
+    The executed action is ``clip(policy_fn(params, obs, k) + ou, -1, 1)``; pass ``ou_sigma=0`` for none.
+    Sizes are static (jit with ``static_argnames=("env", "policy_fn", "num_episodes",
+    "episode_length")``); ``params``, ``ou_theta`` and ``ou_sigma`` are traced.
+
+    Returns: :class:`Transition` with leaves ``[N, T, ...]``.
+    """
+    if num_episodes <= 0:
+        raise ValueError(f"num_episodes must be positive, got {num_episodes}")
+    horizon = env.episode_length if episode_length is None else int(episode_length)
+    if horizon <= 0:
+        raise ValueError(f"episode_length must be positive, got {horizon}")
+    key_reset, key_scan = jax.random.split(key)
+    state = jax.vmap(env.reset)(jax.random.split(key_reset, num_episodes))
+    noise = ou_init(num_episodes, env.action_size)
+
+    def step(carry, k):
+        state, noise = carry
+        k_pi, k_ou = jax.random.split(k)
+        noise = ou_step(noise, k_ou, ou_theta, ou_sigma)
+        action = jnp.clip(policy_fn(params, state.obs, k_pi) + noise, -1.0, 1.0)
+        nxt = jax.vmap(env.step)(state, action)
+        # done marks the horizon given here, which may be shorter than the env's own
+        done = (nxt.info["steps"] >= horizon).astype(jnp.float32)
+        return (nxt, noise), Transition(state.obs, action, nxt.reward, nxt.obs, done)
+
+    _, traj = jax.lax.scan(step, (state, noise), jax.random.split(key_scan, horizon))
+    return jax.tree_util.tree_map(lambda x: jnp.swapaxes(x, 0, 1), traj)  # [T, N] -> [N, T]
+
+
+def episode_returns(transitions: Transition) -> jax.Array:
+    """``[N]`` undiscounted returns of ``[N, T]`` transitions."""
+    return transitions.reward.sum(axis=-1)
