@@ -1,0 +1,261 @@
+"""Trust-region policy optimisation (Schulman et al. 2015) as rllab runs it (appendix E.4.3).
+
+One TRPO step on parameters ``theta`` with surrogate ``L`` (maximised) and mean KL ``D`` from the old
+policy:
+
+1. ``g = grad L(theta)``.
+2. ``x = (F + damping I)^-1 g`` by conjugate gradient, ``F v`` the Hessian-vector product of ``D`` at
+   ``theta`` (the Fisher matrix, as ``D`` has its minimum 0 there), by forward-over-reverse
+   differentiation; no dense matrix is formed.
+3. The full step ``s = sqrt(2 max_kl / (x^T (F + damping I) x)) x``, on which the quadratic model of ``D``
+   equals ``max_kl``.
+4. Backtracking: candidates ``theta + ratio^k s``, ``k = 0 .. max_backtracks - 1``; the first with
+   ``L > L(theta)`` and ``D <= max_kl`` is taken; if none is, ``theta`` is kept.
+
+All candidates of step 4 are evaluated at once (``vmap``), so the line search costs one batched forward
+pass rather than up to ``max_backtracks`` sequential ones, and it is the same program under ``vmap``.
+
+The step is generic over pytrees and objectives: :func:`trpo` returns an optax-like ``(init, update)``
+pair whose ``update`` takes ``surrogate_fn(params) -> scalar`` and ``kl_fn(params) -> scalar`` closures,
+so the same code optimises the Gaussian policy, or the augmented policy ``(policy params, model params)``
+of OLBO (appendix E.1). Loop counts (``cg_iters``, ``max_backtracks``) are static; the radius, damping
+and backtrack ratio are traced (:class:`TRPOHParams`), so a sweep over them is a ``vmap``.
+
+Conjugate gradient: ``jax.scipy.sparse.linalg.cg`` works on pytrees and under ``jit`` and ``vmap`` in
+jax 0.10 (a ``while_loop`` that stops at ``maxiter`` or ``|r|^2 <= atol^2``), so we use it with
+``maxiter=cg_iters`` and rllab's residual tolerance ``r.r < 1e-10`` (``atol = 1e-5``).
+
+GAE (Schulman et al. 2016) is here too, on ``[..., T]`` arrays.
+"""
+
+from __future__ import annotations
+
+from typing import Any, Callable, NamedTuple
+
+import chex
+import jax
+import jax.numpy as jnp
+from flax import struct
+from jax.scipy.sparse.linalg import cg
+
+PyTree = Any
+ScalarFn = Callable[[PyTree], jax.Array]
+
+
+# --- advantages -----------------------------------------------------------------------------------
+def gae_advantages(
+    reward: jax.Array,
+    value: jax.Array,
+    done: jax.Array,
+    *,
+    discount: float | jax.Array = 0.99,
+    gae_lambda: float | jax.Array = 1.0,
+    terminal_value: jax.Array | None = None,
+) -> jax.Array:
+    """Generalised advantage estimates ``[..., T]`` (GAE, eq. (16) of Schulman et al. 2016).
+
+    ``delta_t = r_t + gamma V_{t+1} - V_t`` and ``A_t = delta_t + gamma lambda A_{t+1}``, with the sum
+    cut at every ``done_t = 1``. ``V_{t+1}`` is ``value[t+1]`` inside an episode and
+    ``terminal_value[t]`` after its last step. ``terminal_value`` defaults to 0, as rllab: a path's end
+    (here a time limit) is treated as terminal, no bootstrap. Pass ``V(next_obs)`` to bootstrap the
+    truncation instead.
+
+    Args: ``reward``, ``value``, ``done`` ``[..., T]`` (time last; ``done`` 1.0 at an episode's last step).
+    """
+    if terminal_value is None:
+        terminal_value = jnp.zeros_like(value)
+    chex.assert_equal_shape([reward, value, done, terminal_value])
+    next_value = jnp.concatenate([value[..., 1:], jnp.zeros_like(value[..., :1])], axis=-1)
+    next_value = jnp.where(done > 0, terminal_value, next_value)
+    delta = reward + discount * next_value - value
+    return _discounted_cumsum(delta, done, discount * gae_lambda)
+
+
+def discounted_returns(reward: jax.Array, done: jax.Array, *, discount: float | jax.Array = 0.99) -> jax.Array:
+    """``R_t = r_t + gamma R_{t+1}``, cut at ``done``; ``[..., T]``. rllab fits its baseline to these."""
+    return _discounted_cumsum(reward, done, discount)
+
+
+def _discounted_cumsum(x: jax.Array, done: jax.Array, rate: float | jax.Array) -> jax.Array:
+    """``y_t = x_t + rate (1 - done_t) y_{t+1}`` over the last axis (a reverse scan)."""
+
+    def step(carry, inputs):
+        x_t, done_t = inputs
+        y = x_t + rate * (1.0 - done_t) * carry
+        return y, y
+
+    xs = (jnp.moveaxis(x, -1, 0), jnp.moveaxis(done.astype(x.dtype), -1, 0))
+    _, ys = jax.lax.scan(step, jnp.zeros_like(x[..., 0]), xs, reverse=True)
+    return jnp.moveaxis(ys, 0, -1)
+
+
+def normalize_advantages(advantages: jax.Array, eps: float = 1e-8) -> jax.Array:
+    """``(A - mean A) / (std A + eps)`` over all entries (rllab's ``center_adv=True``)."""
+    return (advantages - advantages.mean()) / (advantages.std() + eps)
+
+
+# --- the natural-gradient step --------------------------------------------------------------------
+@struct.dataclass
+class TRPOHParams:
+    """Traced TRPO hyperparameters (rllab's defaults); scalars or, under ``vmap``, batched leaves.
+
+    ``max_kl`` is the trust-region radius ("step size" 0.01, E.4.3), ``damping`` rllab's ``reg_coeff``
+    added to the Fisher matrix, ``backtrack_ratio`` the line search's shrink factor.
+    """
+
+    max_kl: float | jax.Array = 0.01
+    damping: float | jax.Array = 1e-5
+    backtrack_ratio: float | jax.Array = 0.8
+
+
+class TRPOState(NamedTuple):
+    """``count``: the number of updates taken (accepted or not)."""
+
+    count: jax.Array
+
+
+class TRPOInfo(NamedTuple):
+    """Diagnostics of one update (scalars)."""
+
+    surrogate_before: jax.Array
+    surrogate_after: jax.Array  # equals surrogate_before when no candidate was accepted
+    kl_after: jax.Array  # 0 when no candidate was accepted
+    accepted: jax.Array  # bool
+    num_backtracks: jax.Array  # int32: index of the accepted candidate, max_backtracks if none
+    grad_norm: jax.Array
+    step_size: jax.Array  # the full step's scale sqrt(2 max_kl / x^T F x)
+
+
+class TRPO(NamedTuple):
+    """An optax-like pair: ``init(params) -> TRPOState``;
+    ``update(state, params, *, surrogate_fn, kl_fn, hparams) -> (new_params, state, TRPOInfo)``."""
+
+    init: Callable[[PyTree], TRPOState]
+    update: Callable[..., tuple[PyTree, TRPOState, TRPOInfo]]
+
+
+def fisher_vector_product(kl_fn: ScalarFn, params: PyTree, v: PyTree, damping: float | jax.Array = 0.0) -> PyTree:
+    """``(H + damping I) v`` with ``H`` the Hessian of ``kl_fn`` at ``params`` (``jvp`` of ``grad``).
+
+    At the old parameters ``H`` is the Fisher matrix of the policy, averaged over the batch's states.
+    """
+    hv = jax.jvp(jax.grad(kl_fn), (params,), (v,))[1]
+    return jax.tree_util.tree_map(lambda h, x: h + damping * x, hv, v)
+
+
+def natural_gradient(
+    surrogate_fn: ScalarFn,
+    kl_fn: ScalarFn,
+    params: PyTree,
+    *,
+    damping: float | jax.Array = 1e-5,
+    cg_iters: int = 10,
+    residual_tol: float = 1e-10,
+) -> tuple[PyTree, PyTree]:
+    """``(x, g)`` with ``g = grad surrogate_fn(params)`` and ``x ~ (F + damping I)^-1 g`` (``cg_iters`` CG steps).
+
+    CG starts at 0 and stops early when ``r.r < residual_tol`` (rllab's ``cg``). Both are pytrees like
+    ``params``.
+    """
+    g = jax.grad(surrogate_fn)(params)
+    matvec = lambda v: fisher_vector_product(kl_fn, params, v, damping)  # noqa: E731
+    x, _ = cg(matvec, g, tol=0.0, atol=residual_tol**0.5, maxiter=cg_iters)
+    return x, g
+
+
+def line_search(
+    surrogate_fn: ScalarFn,
+    kl_fn: ScalarFn,
+    params: PyTree,
+    full_step: PyTree,
+    surrogate_before: jax.Array,
+    *,
+    max_kl: float | jax.Array,
+    backtrack_ratio: float | jax.Array,
+    max_backtracks: int,
+) -> tuple[PyTree, jax.Array, jax.Array, jax.Array, jax.Array]:
+    """Picks ``params + ratio^k full_step`` for the least ``k < max_backtracks`` with
+    ``surrogate > surrogate_before`` and ``kl <= max_kl`` (both finite); keeps ``params`` if none.
+
+    Returns ``(new_params, accepted, k, surrogate_after, kl_after)``; ``k = max_backtracks`` if rejected.
+    """
+    ratios = jnp.asarray(backtrack_ratio) ** jnp.arange(max_backtracks)
+    candidates = jax.vmap(lambda r: jax.tree_util.tree_map(lambda p, s: p + r * s, params, full_step))(ratios)
+    surrogates = jax.vmap(surrogate_fn)(candidates)
+    kls = jax.vmap(kl_fn)(candidates)
+    ok = (surrogates > surrogate_before) & (kls <= max_kl) & jnp.isfinite(surrogates) & jnp.isfinite(kls)
+    accepted = jnp.any(ok)
+    k = jnp.where(accepted, jnp.argmax(ok), max_backtracks).astype(jnp.int32)
+    k_safe = jnp.minimum(k, max_backtracks - 1)
+    new_params = jax.tree_util.tree_map(
+        lambda p, c: jnp.where(accepted, c[k_safe], p), params, candidates
+    )
+    surrogate_after = jnp.where(accepted, surrogates[k_safe], surrogate_before)
+    kl_after = jnp.where(accepted, kls[k_safe], 0.0)
+    return new_params, accepted, k, surrogate_after, kl_after
+
+
+def trpo(cg_iters: int = 10, max_backtracks: int = 15, residual_tol: float = 1e-10) -> TRPO:
+    """The TRPO step as an optax-like ``(init, update)`` pair; the arguments are static loop sizes.
+
+    ``update(state, params, *, surrogate_fn, kl_fn, hparams=TRPOHParams())`` takes one natural-gradient
+    step of ``params`` (any pytree of float arrays): ``surrogate_fn(params) -> scalar`` is maximised,
+    ``kl_fn(params) -> scalar`` is the mean KL from the old policy (closed over, ``stop_gradient``) to
+    ``params``, 0 with zero gradient at the ``params`` given.
+
+    >>> p0 = {"w": jnp.zeros(3)}
+    >>> surr = lambda p: p["w"] @ jnp.array([1.0, 0.0, 0.0])   # maximised
+    >>> kl = lambda p: 0.5 * jnp.sum((p["w"] - p0["w"]) ** 2)   # Fisher = I
+    >>> opt = trpo()
+    >>> p1, state, info = jax.jit(lambda p: opt.update(opt.init(p), p, surrogate_fn=surr, kl_fn=kl))(p0)
+    >>> bool(info.accepted), float(info.kl_after) <= 0.01
+    (True, True)
+
+    For a policy, :func:`olbo_jax.policy.trpo_objectives` builds ``surr`` and ``kl`` from a batch.
+    """
+    if cg_iters <= 0 or max_backtracks <= 0:
+        raise ValueError(f"cg_iters and max_backtracks must be positive, got {cg_iters}, {max_backtracks}")
+
+    def init(params: PyTree) -> TRPOState:
+        del params
+        return TRPOState(jnp.zeros((), jnp.int32))
+
+    def update(state, params, *, surrogate_fn, kl_fn, hparams: TRPOHParams = TRPOHParams()):
+        return _trpo_update(state, params, surrogate_fn, kl_fn, hparams, cg_iters, max_backtracks, residual_tol)
+
+    return TRPO(init, update)
+
+
+def _tree_vdot(a: PyTree, b: PyTree) -> jax.Array:
+    return sum(jnp.vdot(x, y) for x, y in zip(jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b)))
+
+
+def _trpo_update(state, params, surrogate_fn, kl_fn, hparams, cg_iters, max_backtracks, residual_tol):
+    surrogate_before = surrogate_fn(params)
+    x, g = natural_gradient(
+        surrogate_fn, kl_fn, params, damping=hparams.damping, cg_iters=cg_iters, residual_tol=residual_tol
+    )
+    shs = _tree_vdot(x, fisher_vector_product(kl_fn, params, x, hparams.damping))
+    step_size = jnp.sqrt(2.0 * hparams.max_kl / (shs + 1e-8))
+    step_size = jnp.where(jnp.isfinite(step_size), step_size, 1.0)  # rllab's fallback
+    full_step = jax.tree_util.tree_map(lambda v: step_size * v, x)
+    new_params, accepted, k, surrogate_after, kl_after = line_search(
+        surrogate_fn,
+        kl_fn,
+        params,
+        full_step,
+        surrogate_before,
+        max_kl=hparams.max_kl,
+        backtrack_ratio=hparams.backtrack_ratio,
+        max_backtracks=max_backtracks,
+    )
+    info = TRPOInfo(
+        surrogate_before=surrogate_before,
+        surrogate_after=surrogate_after,
+        kl_after=kl_after,
+        accepted=accepted,
+        num_backtracks=k,
+        grad_norm=jnp.sqrt(_tree_vdot(g, g)),
+        step_size=step_size,
+    )
+    return new_params, TRPOState(state.count + 1), info
