@@ -7,8 +7,10 @@ stderr with exit status 2, before anything compiles.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import sys
 import time
+from pathlib import Path
 
 EXIT_USAGE = 2
 
@@ -32,11 +34,96 @@ def _positive_int(text: str) -> int:
     return value
 
 
+def _number(text: str) -> float:
+    try:
+        return float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+
+
+def _integer(text: str) -> int:
+    try:
+        return int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
+
+
+def _boolean(text: str) -> bool:
+    if text.lower() in ("true", "1", "yes", "on"):
+        return True
+    if text.lower() in ("false", "0", "no", "off"):
+        return False
+    raise argparse.ArgumentTypeError(f"expected true or false, got {text!r}")
+
+
+# fields with their own options (or none) in ``olbo train``
+_EXPLICIT = ("env", "algo", "preset", "seeds", "stages")
+
+
+def _add_config_options(parser: argparse.ArgumentParser) -> None:
+    """One ``--field-name`` option per :class:`~olbo_jax.config.Config` field, defaulting to the preset's."""
+    from olbo_jax import config as cfg
+
+    paper, smoke = cfg.Config(), cfg.preset_values("smoke", "halfcheetah")
+    paper_eps = cfg.preset_values("paper", "swimmer")["episodes_per_stage"]
+    group = parser.add_argument_group(
+        "config overrides",
+        "Every field of the config. Defaults are the paper preset's (appendix E); the smoke preset's follow. "
+        f"Sweepable hyperparameters ({', '.join(n.replace('_', '-') for n in cfg.SWEEPABLE)}) take several "
+        "values: every combination trains with every seed, in one compiled program.",
+    )
+    for f in dataclasses.fields(cfg.Config):
+        if f.name in _EXPLICIT:
+            continue
+        default = getattr(paper, f.name)
+        shown = default
+        if f.name == "episodes_per_stage":
+            shown = f"{default} (halfcheetah), {paper_eps} (swimmer)"
+        if f.name in smoke:
+            shown = f"{shown}; smoke: {smoke[f.name]}"
+        kwargs: dict = {"default": None, "dest": f.name, "help": f"default: {shown}"}
+        if f.name in cfg.SWEEPABLE:
+            kwargs.update(type=_number, nargs="+", metavar="X")
+        elif isinstance(default, bool):
+            kwargs.update(type=_boolean, metavar="{true,false}")
+        elif isinstance(default, tuple):
+            kwargs.update(type=_positive_int, nargs="+", metavar="N")
+        elif isinstance(default, int):
+            kwargs.update(type=_integer, metavar="N")
+        elif isinstance(default, float):
+            kwargs.update(type=_number, metavar="X")
+        else:
+            kwargs.update(type=str)
+        group.add_argument("--" + f.name.replace("_", "-"), **kwargs)
+
+
 def _build_parser() -> argparse.ArgumentParser:
+    from olbo_jax import config as cfg
     from olbo_jax import envs
 
     parser = _Parser(prog="olbo", description="OLBO and model-based RL baselines in JAX on MuJoCo MJX.")
     sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
+    train = sub.add_parser(
+        "train",
+        help="train a sweep (seeds x hyperparameters) of one algorithm on one env",
+        description="Train; writes config.json, metrics.jsonl and checkpoints/ in --out. Exit status: 0 done, "
+        "2 bad input (nothing written), 3 non-finite values (the last good checkpoint kept), 130 interrupted.",
+    )
+    train.add_argument("--env", default="halfcheetah", help=f"one of {', '.join(envs.names())} (default: halfcheetah)")
+    train.add_argument("--algo", default="l1-mb-trpo", help=f"one of {', '.join(cfg.ALGOS)} (default: l1-mb-trpo)")
+    train.add_argument("--preset", default="paper", help=f"one of {', '.join(cfg.PRESETS)} (default: paper)")
+    train.add_argument("--seeds", type=_integer, nargs="+", default=[0], metavar="S", help="default: 0")
+    train.add_argument("--stages", type=_positive_int, default=None, metavar="N", help="default: 20; smoke: 2")
+    train.add_argument("--out", required=True, type=Path, metavar="DIR", help="the run folder")
+    train.add_argument("--resume", action="store_true", help="continue the run in --out from its latest checkpoint")
+    train.add_argument("--fused", action="store_true",
+                       help="run each stage as one program (no per-phase wall times in the metrics)")
+    train.add_argument("--no-progress", action="store_true", help="no progress bar or lines on stderr")
+    _add_config_options(train)
+    plot = sub.add_parser("plot", help="PNG learning curves of run folders: mean +- std over seeds against env steps")
+    plot.add_argument("dirs", nargs="+", type=Path, metavar="DIR")
+    plot.add_argument("--output", type=Path, default=None, help="the PNG (default: DIR/learning_curve.png of the first DIR)")
+    plot.add_argument("--metric", default="eval_return", help="the metric on the y axis (default: eval_return)")
     demo = sub.add_parser(
         "rollout",
         help="vectorised real rollouts of random-init policies; prints returns and env steps/s",
@@ -83,13 +170,42 @@ def _cmd_rollout(args) -> int:
     return 0
 
 
+def _cmd_train(args) -> int:
+    from olbo_jax import config as cfg
+    from olbo_jax import train
+
+    overrides = {f.name: getattr(args, f.name) for f in dataclasses.fields(cfg.Config) if f.name not in _EXPLICIT}
+    overrides["seeds"] = args.seeds
+    overrides["stages"] = args.stages
+    config = cfg.make_config(args.env, args.algo, args.preset, **overrides)
+    return train.train(config, args.out, resume=args.resume, progress=not args.no_progress, fused=args.fused)
+
+
+def _cmd_plot(args) -> int:
+    from olbo_jax import plot
+
+    path = plot.plot_runs(args.dirs, output=args.output, metric=args.metric)
+    print(path)
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
+    from olbo_jax.config import ConfigError
+    from olbo_jax.runlog import RunDirError
+
     try:
         args = _build_parser().parse_args(argv)
         if args.command == "rollout":
             return _cmd_rollout(args)
+        if args.command == "train":
+            return _cmd_train(args)
+        if args.command == "plot":
+            return _cmd_plot(args)
     except UsageError as err:
         print(str(err).splitlines()[0], file=sys.stderr)
+        return EXIT_USAGE
+    except (ConfigError, RunDirError) as err:
+        print(f"olbo: {str(err).splitlines()[0]}", file=sys.stderr)
         return EXIT_USAGE
     except KeyboardInterrupt:
         print("olbo: interrupted", file=sys.stderr)

@@ -1,9 +1,19 @@
-"""Shared fixtures: each env is built and its reset/step compiled once per test session."""
+"""Shared fixtures: each env is built and its reset/step compiled once per test session.
+
+Every compiled program also goes to a persistent compilation cache shared with the subprocesses the CLI
+tests start, so a stage compiled once (about a minute on a 2-core CPU) is reused by every test of it.
+"""
 
 from __future__ import annotations
 
+import os
+import tempfile
+
 import jax
 import pytest
+
+_CACHE_DIR = os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", tempfile.mkdtemp(prefix="olbo-jax-cache-"))
+jax.config.update("jax_compilation_cache_dir", _CACHE_DIR)
 
 from olbo_jax import envs
 

@@ -1,0 +1,59 @@
+"""Checkpoints of the whole train state, through orbax.
+
+Orbax writes each checkpoint into a temporary folder and renames it into place when complete, so a kill
+during a save leaves the previous checkpoints intact (we never hand-roll that). What is saved is the full
+sweep state: every parameter, optimiser state, normaliser, buffer, RNG key and stage counter, for all runs.
+A checkpoint is named by the number of stages completed.
+"""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+from typing import Any
+
+import jax
+import orbax.checkpoint as ocp
+
+PyTree = Any
+
+
+class Checkpointer:
+    """Saves at stage boundaries, keeps the last ``keep`` and restores the newest intact one."""
+
+    def __init__(self, directory: Path, *, keep: int):
+        self.directory = Path(directory).absolute()
+        self._manager = ocp.CheckpointManager(
+            self.directory,
+            options=ocp.CheckpointManagerOptions(max_to_keep=keep, create=True, enable_async_checkpointing=False),
+        )
+
+    def steps(self) -> list[int]:
+        return sorted(self._manager.all_steps())
+
+    def save(self, stages_done: int, state: PyTree) -> None:
+        self._manager.save(stages_done, args=ocp.args.StandardSave(state))
+        self._manager.wait_until_finished()
+
+    def restore_latest(self, like: PyTree) -> tuple[int, PyTree] | None:
+        """``(stages_done, state)`` from the newest checkpoint that restores; ``None`` if none does.
+
+        ``like`` gives the structure, shapes, dtypes and shardings. A damaged checkpoint (a truncated or
+        missing file) is reported on stderr and the next older one is tried.
+        """
+        abstract = jax.tree_util.tree_map(ocp.utils.to_shape_dtype_struct, like)
+        for step in reversed(self.steps()):
+            try:
+                state = self._manager.restore(step, args=ocp.args.StandardRestore(abstract))
+            except Exception as err:  # orbax raises many types for damaged files
+                first = str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
+                print(
+                    f"olbo: checkpoint {step} in {self.directory} is damaged ({first[:200]}); trying an older one",
+                    file=sys.stderr,
+                )
+                continue
+            return step, state
+        return None
+
+    def close(self) -> None:
+        self._manager.close()

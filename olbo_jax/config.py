@@ -1,0 +1,281 @@
+"""Run configuration: frozen dataclasses, the ``paper`` and ``smoke`` presets, validation.
+
+Two kinds of field (STYLE.md, item 3):
+
+* **static** fields set shapes and loop counts (episodes per stage, network sizes, TRPO iterations...):
+  one compiled program per value;
+* **sweepable** fields are numeric hyperparameters (:data:`SWEEPABLE`). Each holds a tuple of values; the
+  run trains every combination of them with every seed, vmapped in one compiled program. Inside the
+  program they are the traced leaves of :class:`HParams`.
+
+The ``paper`` preset is appendix E of the paper (E.3 architectures, E.4.1 data collection, E.4.2 model
+learning, E.4.3 TRPO); ``smoke`` shrinks every size so a CPU finishes a run, compile included, in about a
+minute.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import itertools
+import math
+from typing import Any
+
+import jax.numpy as jnp
+from flax import struct
+
+ALGOS = ("l1-mb-trpo", "l2-mb-trpo", "mse-mb-trpo", "mf-trpo", "olbo")
+PRESETS = ("paper", "smoke")
+# model-loss norm of each model-based algorithm (section 5: the three baselines differ only here)
+MODEL_NORM = {"l1-mb-trpo": "l1", "l2-mb-trpo": "l2", "mse-mb-trpo": "mse", "olbo": "l1"}
+
+SWEEPABLE = (
+    "model_lr",
+    "max_kl",
+    "discount",
+    "gae_lambda",
+    "cg_damping",
+    "ou_theta",
+    "ou_sigma",
+)
+
+
+class ConfigError(ValueError):
+    """A config value that cannot run; the message names the field."""
+
+
+@dataclasses.dataclass(frozen=True)
+class Config:
+    """Everything a run needs. Sizes are static; :data:`SWEEPABLE` fields are tuples of values."""
+
+    env: str = "halfcheetah"
+    algo: str = "l1-mb-trpo"
+    preset: str = "paper"
+    seeds: tuple[int, ...] = (0,)
+    stages: int = 20
+
+    # data collection (E.4.1)
+    episodes_per_stage: int = 150
+    episode_length: int = 200
+    buffer_stages: int = 5
+    eval_episodes: int = 10
+
+    # dynamics model (E.3, E.4.2)
+    ensemble_size: int = 5
+    model_hidden: tuple[int, ...] = (500, 500)
+    model_batch_size: int = 512
+    model_epochs_first_stage: float = 40.0
+    model_loss_horizon: int = 1
+    update_normaliser_every_stage: bool = False
+    imagine_member: str = "random"
+
+    # policy and TRPO (E.3, E.4.3)
+    policy_hidden: tuple[int, ...] = (32, 32)
+    trpo_iters_per_stage: int = 100
+    trpo_batch_size: int = 4000
+    imagine_horizon: int = 200
+    cg_iters: int = 10
+    max_backtracks: int = 15
+
+    # sweepable numeric hyperparameters
+    model_lr: tuple[float, ...] = (1e-3,)
+    max_kl: tuple[float, ...] = (0.01,)
+    discount: tuple[float, ...] = (0.99,)
+    gae_lambda: tuple[float, ...] = (1.0,)
+    cg_damping: tuple[float, ...] = (1e-5,)
+    ou_theta: tuple[float, ...] = (0.15,)
+    ou_sigma: tuple[float, ...] = (0.3,)
+
+    # host loop
+    checkpoint_every: int = 1
+    keep_checkpoints: int = 3
+
+    def to_json(self) -> dict[str, Any]:
+        return {f.name: (list(v) if isinstance(v := getattr(self, f.name), tuple) else v) for f in dataclasses.fields(self)}
+
+    @classmethod
+    def from_json(cls, data: dict[str, Any]) -> "Config":
+        known = {f.name: f for f in dataclasses.fields(cls)}
+        kwargs = {k: (tuple(v) if isinstance(v, list) else v) for k, v in data.items() if k in known}
+        return cls(**kwargs)
+
+    @property
+    def is_model_based(self) -> bool:
+        return self.algo != "mf-trpo"
+
+    @property
+    def model_norm(self) -> str:
+        return MODEL_NORM.get(self.algo, "l1")
+
+    @property
+    def imagined_trajectories(self) -> int:
+        """Trajectories per imagined TRPO batch: ``trpo_batch_size / imagine_horizon`` (E.4.3)."""
+        return self.trpo_batch_size // self.imagine_horizon
+
+    @property
+    def mf_episodes_per_iter(self) -> int:
+        """MF-TRPO: real episodes per TRPO batch (4000 samples = 20 episodes of 200 steps)."""
+        return max(1, self.trpo_batch_size // self.episode_length)
+
+    @property
+    def mf_iters_per_stage(self) -> int:
+        """MF-TRPO: TRPO iterations per stage, spending the model-based stage's real-sample budget."""
+        return max(1, self.episodes_per_stage // self.mf_episodes_per_iter)
+
+    @property
+    def steps_per_stage(self) -> int:
+        """Real env steps a stage collects (counted in ``env_steps``; evaluation episodes are not)."""
+        if self.is_model_based:
+            return self.episodes_per_stage * self.episode_length
+        return self.mf_iters_per_stage * self.mf_episodes_per_iter * self.episode_length
+
+    @property
+    def buffer_capacity(self) -> int:
+        return self.buffer_stages * self.episodes_per_stage * self.episode_length
+
+    @property
+    def sweep_size(self) -> int:
+        return len(self.seeds) * math.prod(len(getattr(self, n)) for n in SWEEPABLE)
+
+
+@struct.dataclass
+class HParams:
+    """The traced numeric hyperparameters of one run (leading ``[R]`` axis when vmapped over a sweep)."""
+
+    model_lr: jnp.ndarray
+    max_kl: jnp.ndarray
+    discount: jnp.ndarray
+    gae_lambda: jnp.ndarray
+    cg_damping: jnp.ndarray
+    ou_theta: jnp.ndarray
+    ou_sigma: jnp.ndarray
+
+
+def sweep_runs(config: Config) -> list[dict[str, Any]]:
+    """Every (seed, hyperparameter combination) of the sweep, in run order.
+
+    Each item is ``{"run": r, "seed": s, <sweepable name>: value, ...}``; hyperparameter combinations vary
+    slowest, seeds fastest.
+    """
+    runs = []
+    for combo in itertools.product(*(getattr(config, n) for n in SWEEPABLE)):
+        for seed in config.seeds:
+            runs.append({"run": len(runs), "seed": int(seed), **dict(zip(SWEEPABLE, combo))})
+    return runs
+
+
+def stack_hparams(runs: list[dict[str, Any]]) -> HParams:
+    """``[R]``-stacked :class:`HParams` of :func:`sweep_runs`' items (float32)."""
+    return HParams(**{n: jnp.asarray([r[n] for r in runs], jnp.float32) for n in SWEEPABLE})
+
+
+# --- presets -------------------------------------------------------------------------------------------
+
+_PAPER_EPISODES = {"swimmer": 60, "halfcheetah": 150, "noisy-halfcheetah": 150}  # E.4.1
+
+_SMOKE = dict(
+    stages=2,
+    episodes_per_stage=4,
+    episode_length=20,
+    eval_episodes=2,
+    ensemble_size=2,
+    model_hidden=(32, 32),
+    model_batch_size=32,
+    model_epochs_first_stage=4.0,
+    policy_hidden=(16, 16),
+    trpo_iters_per_stage=3,
+    trpo_batch_size=80,
+    imagine_horizon=20,
+    cg_iters=5,
+    max_backtracks=5,
+)
+
+
+def preset_values(preset: str, env: str) -> dict[str, Any]:
+    """The field values a preset sets for ``env`` (fields it does not name keep the defaults above)."""
+    if preset == "paper":
+        return {"episodes_per_stage": _PAPER_EPISODES.get(env, 150)}
+    if preset == "smoke":
+        return dict(_SMOKE)
+    raise ConfigError(f"unknown preset {preset!r}; known presets: {', '.join(PRESETS)}")
+
+
+def make_config(env: str, algo: str, preset: str = "paper", **overrides: Any) -> Config:
+    """The resolved config: defaults, then the preset, then ``overrides``; validated."""
+    from olbo_jax import envs  # late: the env registry imports MJX
+
+    if env not in envs.names():
+        raise ConfigError(f"unknown env {env!r}; known envs: {', '.join(envs.names())}")
+    if algo not in ALGOS:
+        raise ConfigError(f"unknown algorithm {algo!r}; known algorithms: {', '.join(ALGOS)}")
+    fields = {f.name for f in dataclasses.fields(Config)}
+    unknown = sorted(set(overrides) - fields)
+    if unknown:
+        raise ConfigError(f"unknown config field(s): {', '.join(unknown)}")
+    values = {**preset_values(preset, env), **{k: v for k, v in overrides.items() if v is not None}}
+    for name in SWEEPABLE:
+        if name in values and not isinstance(values[name], (tuple, list)):
+            values[name] = (values[name],)
+    for name in ("seeds", "model_hidden", "policy_hidden", *SWEEPABLE):
+        if name in values:
+            values[name] = tuple(values[name])
+    config = Config(env=env, algo=algo, preset=preset, **values)
+    validate(config)
+    return config
+
+
+def _require(ok: bool, field: str, message: str) -> None:
+    if not ok:
+        raise ConfigError(f"{field.replace('_', '-')}: {message}")
+
+
+def validate(config: Config) -> None:
+    """Raises :class:`ConfigError` naming the first field that cannot run. Nothing compiles before this."""
+    for f in dataclasses.fields(Config):
+        value = getattr(config, f.name)
+        if f.type in ("int", int):
+            _require(isinstance(value, int) and not isinstance(value, bool), f.name, f"expected an integer, got {value!r}")
+        if f.type in ("float", float):
+            _require(isinstance(value, (int, float)) and not isinstance(value, bool), f.name, f"expected a number, got {value!r}")
+        if f.type in ("bool", bool):
+            _require(isinstance(value, bool), f.name, f"expected true or false, got {value!r}")
+    positive = (
+        "stages", "episodes_per_stage", "episode_length", "buffer_stages", "eval_episodes", "ensemble_size",
+        "model_batch_size", "model_loss_horizon", "trpo_iters_per_stage", "trpo_batch_size",
+        "imagine_horizon", "cg_iters", "max_backtracks", "checkpoint_every", "keep_checkpoints",
+    )
+    for name in positive:
+        _require(getattr(config, name) > 0, name, f"must be positive, got {getattr(config, name)}")
+    _require(config.model_epochs_first_stage > 0, "model_epochs_first_stage", "must be positive")
+    _require(len(config.seeds) > 0, "seeds", "at least one seed")
+    _require(len(set(config.seeds)) == len(config.seeds), "seeds", "seeds must be distinct")
+    for s in config.seeds:
+        _require(isinstance(s, int) and not isinstance(s, bool) and 0 <= s < 2**31, "seeds", f"seeds are integers in [0, 2^31), got {s!r}")
+    for name in ("model_hidden", "policy_hidden"):
+        sizes = getattr(config, name)
+        _require(len(sizes) > 0 and all(isinstance(h, int) and h > 0 for h in sizes), name, f"positive layer sizes, got {sizes}")
+    _require(config.imagine_member in ("random", "fixed"), "imagine_member", "one of random, fixed")
+    _require(
+        config.trpo_batch_size % config.imagine_horizon == 0,
+        "trpo_batch_size",
+        f"must be a multiple of imagine-horizon ({config.imagine_horizon}), got {config.trpo_batch_size}",
+    )
+    _require(
+        config.model_loss_horizon <= config.episode_length,
+        "model_loss_horizon",
+        f"at most episode-length ({config.episode_length})",
+    )
+    ranges = {
+        "model_lr": (lambda v: v > 0, "> 0"),
+        "max_kl": (lambda v: v > 0, "> 0"),
+        "discount": (lambda v: 0 < v < 1, "in (0, 1)"),
+        "gae_lambda": (lambda v: 0 <= v <= 1, "in [0, 1]"),
+        "cg_damping": (lambda v: v >= 0, ">= 0"),
+        "ou_theta": (lambda v: v > 0, "> 0"),
+        "ou_sigma": (lambda v: v >= 0, ">= 0"),
+    }
+    for name, (ok, text) in ranges.items():
+        values = getattr(config, name)
+        _require(len(values) > 0, name, "at least one value")
+        for v in values:
+            _require(isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v), name, f"expected a number, got {v!r}")
+            _require(ok(v), name, f"must be {text}, got {v}")

@@ -1,0 +1,74 @@
+"""``olbo plot``: learning curves of run folders, mean +- std over seeds against real env steps."""
+
+from __future__ import annotations
+
+import json
+from collections import defaultdict
+from pathlib import Path
+from typing import Sequence
+
+import numpy as np
+
+from olbo_jax import runlog
+from olbo_jax.runlog import RunDirError
+
+
+def curves(run_dir: Path, metric: str = "eval_return") -> dict[str, tuple[np.ndarray, np.ndarray, np.ndarray, int]]:
+    """``label -> (env_steps [K], mean [K], std [K], num_seeds)`` of one run folder.
+
+    Runs that share every hyperparameter (they differ only in the seed) form one curve; a stage enters a
+    curve only when every seed of it has reached that stage.
+    """
+    config_path = run_dir / runlog.CONFIG_FILE
+    if not config_path.exists():
+        raise RunDirError(f"{run_dir} holds no run (no {runlog.CONFIG_FILE})")
+    meta = json.loads(config_path.read_text())
+    config, sweepable = meta["config"], meta.get("sweepable", [])
+    swept = [n for n in sweepable if len(config.get(n, [])) > 1]
+    groups: dict[str, dict[int, dict[int, tuple[int, float]]]] = defaultdict(lambda: defaultdict(dict))
+    for row in runlog.read_metrics(run_dir / runlog.METRICS_FILE):
+        if row.get(metric) is None:
+            continue
+        hp = ", ".join(f"{n}={row[n]:g}" for n in swept)
+        label = f"{config['algo']} ({config['env']})" + (f" {hp}" if hp else "")
+        groups[label][row["stage"]][row["seed"]] = (row["env_steps"], row[metric])
+    out = {}
+    for label, stages in groups.items():
+        seeds = set().union(*(s.keys() for s in stages.values()))
+        complete = sorted(k for k, s in stages.items() if set(s) == seeds)
+        steps = np.array([np.mean([v[0] for v in stages[k].values()]) for k in complete])
+        values = np.array([[v[1] for v in stages[k].values()] for k in complete]).reshape(len(complete), -1)
+        out[label] = (steps, values.mean(1), values.std(1), len(seeds))
+    return out
+
+
+def plot_runs(dirs: Sequence[Path], *, output: Path | None = None, metric: str = "eval_return") -> Path:
+    """Draws every curve of ``dirs`` in one PNG; returns its path."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    dirs = [Path(d) for d in dirs]
+    output = Path(output) if output is not None else dirs[0] / "learning_curve.png"
+    fig, ax = plt.subplots(figsize=(7, 4.5))
+    drawn = 0
+    for d in dirs:
+        for label, (x, mean, std, n) in curves(d, metric).items():
+            if len(x) == 0:
+                continue
+            (line,) = ax.plot(x, mean, label=f"{label}, {n} seed{'s' if n > 1 else ''}")
+            ax.fill_between(x, mean - std, mean + std, color=line.get_color(), alpha=0.2)
+            drawn += 1
+    if drawn == 0:
+        plt.close(fig)
+        raise RunDirError(f"no {metric} values in {', '.join(map(str, dirs))}")
+    ax.set_xlabel("real env steps")
+    ax.set_ylabel(metric.replace("_", " "))
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    output.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(output, dpi=120)
+    plt.close(fig)
+    return output

@@ -1,0 +1,122 @@
+"""What a run writes in its folder: ``config.json`` and ``metrics.jsonl``.
+
+* ``config.json`` is written once, atomically (a temporary file renamed over), before anything compiles.
+* ``metrics.jsonl`` holds one JSON object per run (seed x hyperparameters) per stage. Each line is written
+  whole with one ``write`` and flushed; a reader (and ``--resume``) ignores a partial last line, which only
+  a kill in the middle of that write can leave.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import tempfile
+from pathlib import Path
+from typing import Any, Iterable
+
+CONFIG_FILE = "config.json"
+METRICS_FILE = "metrics.jsonl"
+CHECKPOINT_DIR = "checkpoints"
+
+
+class RunDirError(Exception):
+    """A folder that cannot hold this run (exists without --resume, unwritable, nothing to resume...)."""
+
+
+def holds_run(out: Path) -> bool:
+    """Whether ``out`` already holds a run's files."""
+    return any((out / name).exists() for name in (CONFIG_FILE, METRICS_FILE, CHECKPOINT_DIR))
+
+
+def check_writable(out: Path) -> None:
+    """Raises :class:`RunDirError` unless ``out`` exists (or can be made) and takes a file; writes nothing."""
+    probe_parent = out
+    while not probe_parent.exists():
+        probe_parent = probe_parent.parent
+    if not probe_parent.is_dir():
+        raise RunDirError(f"--out {out}: {probe_parent} is not a folder")
+    if not os.access(probe_parent, os.W_OK | os.X_OK):
+        raise RunDirError(f"--out {out}: {probe_parent} is not writable")
+
+
+def write_json_atomic(path: Path, data: Any) -> None:
+    """Writes ``data`` as JSON to ``path`` via a temporary file in the same folder and a rename."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent)
+    try:
+        with os.fdopen(fd, "w") as f:
+            json.dump(data, f, indent=2, sort_keys=True)
+            f.write("\n")
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def _clean(value: Any) -> Any:
+    """JSON-safe: non-finite floats become null (JSON has no NaN), numpy scalars become Python ones."""
+    if isinstance(value, dict):
+        return {k: _clean(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_clean(v) for v in value]
+    if hasattr(value, "item"):
+        value = value.item()
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    return value
+
+
+def read_metrics(path: Path) -> list[dict[str, Any]]:
+    """The complete lines of a metrics file (a partial last line, from a kill mid-write, is skipped)."""
+    if not path.exists():
+        return []
+    rows = []
+    with open(path, "rb") as f:
+        data = f.read()
+    for line in data.split(b"\n"):
+        if not line.strip():
+            continue
+        try:
+            rows.append(json.loads(line))
+        except json.JSONDecodeError:
+            continue  # only a torn last line can fail to parse
+    return rows
+
+
+class MetricsWriter:
+    """Appends whole metrics lines to ``metrics.jsonl``, flushed and fsynced per stage."""
+
+    def __init__(self, path: Path):
+        self.path = path
+        self._file = open(path, "ab")
+
+    def write(self, rows: Iterable[dict[str, Any]]) -> None:
+        payload = b"".join((json.dumps(_clean(r), sort_keys=True) + "\n").encode() for r in rows)
+        self._file.write(payload)
+        self._file.flush()
+        os.fsync(self._file.fileno())
+
+    def close(self) -> None:
+        self._file.close()
+
+
+def truncate_metrics(path: Path, keep_stages_below: int) -> None:
+    """Rewrites ``metrics.jsonl`` keeping the complete lines of stages ``< keep_stages_below``.
+
+    A resume continues from a checkpoint, which may be older than the last metrics written; the lines of
+    the stages it repeats are dropped so that each (run, stage) appears once.
+    """
+    rows = [r for r in read_metrics(path) if r.get("stage", -1) < keep_stages_below]
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent)
+    try:
+        with os.fdopen(fd, "wb") as f:
+            f.write(b"".join((json.dumps(r, sort_keys=True) + "\n").encode() for r in rows))
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise

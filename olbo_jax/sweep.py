@@ -1,0 +1,108 @@
+"""Seeds x hyperparameters in one compiled program, sharded over the visible devices.
+
+A sweep of ``R`` runs (:func:`olbo_jax.config.sweep_runs`) is the stage's per-run functions under
+``jax.vmap``: every leaf of the state has a leading ``[R]`` axis, and the traced hyperparameters
+(:class:`olbo_jax.config.HParams`) are ``[R]`` vectors, so changing a learning rate or a KL radius never
+recompiles. Each run's PRNG key is ``PRNGKey(seed)``: seed 1 inside a sweep draws exactly the numbers of
+seed 1 alone.
+
+With several devices the run axis is sharded over a 1-D ``jax.sharding.Mesh`` named ``"runs"`` (the
+largest device count that divides ``R``); XLA then runs each device's runs on that device with no
+communication, since runs never interact.
+"""
+
+from __future__ import annotations
+
+import time
+from typing import Any, Sequence
+
+import jax
+import numpy as np
+from jax.sharding import Mesh, NamedSharding, PartitionSpec
+
+from olbo_jax import envs
+from olbo_jax.config import Config, HParams, stack_hparams, sweep_runs
+from olbo_jax.stage import Stage, TrainState, make_stage
+
+
+def make_env(config: Config):
+    """The env of ``config`` with its episode length."""
+    return envs.make(config.env, episode_length=config.episode_length)
+
+
+def devices_for(num_runs: int, devices: Sequence[jax.Device] | None = None) -> list[jax.Device]:
+    """The devices the sweep shards over: the most of ``devices`` (default all) whose count divides ``R``."""
+    devices = list(jax.devices() if devices is None else devices)
+    n = max(d for d in range(1, len(devices) + 1) if num_runs % d == 0)
+    return devices[:n]
+
+
+class Sweep:
+    """The compiled, vmapped, sharded stage of one config.
+
+    Attributes:
+      runs: one dict per run (``run``, ``seed``, each sweepable hyperparameter).
+      hparams: ``[R]``-stacked :class:`HParams`, placed on the devices.
+      devices: the devices in use.
+    """
+
+    def __init__(self, config: Config, *, devices: Sequence[jax.Device] | None = None, env=None):
+        self.config = config
+        self.env = make_env(config) if env is None else env
+        self.stage: Stage = make_stage(config, self.env)
+        self.runs = sweep_runs(config)
+        self.devices = devices_for(len(self.runs), devices)
+        self.mesh = Mesh(np.asarray(self.devices), ("runs",))
+        self.sharding = NamedSharding(self.mesh, PartitionSpec("runs"))
+        self.hparams: HParams = jax.device_put(stack_hparams(self.runs), self.sharding)
+        # donation lets XLA update the buffer in place; the CPU backend ignores it with a warning
+        donate = (0,) if self.devices[0].platform != "cpu" else ()
+        s = self.sharding
+        self._init = jax.jit(jax.vmap(self.stage.init), out_shardings=s)
+        self._phases = [
+            jax.jit(jax.vmap(p), in_shardings=(s, s), out_shardings=(s, s), donate_argnums=donate)
+            for p in (self.stage.collect, self.stage.fit_model, self.stage.improve_policy, self.stage.evaluate)
+        ]
+        self._step = jax.jit(jax.vmap(self.stage.step), in_shardings=(s, s), out_shardings=(s, s), donate_argnums=donate)
+
+    @property
+    def num_runs(self) -> int:
+        return len(self.runs)
+
+    def keys(self) -> jax.Array:
+        """``[R, 2]``: ``PRNGKey(seed)`` of each run."""
+        return jax.device_put(np.stack([np.asarray(jax.random.PRNGKey(r["seed"])) for r in self.runs]), self.sharding)
+
+    def init(self) -> TrainState:
+        """The ``[R]`` initial state."""
+        return self._init(self.keys())
+
+    def abstract_state(self) -> Any:
+        """Shapes, dtypes and shardings of the state, without computing it (for restoring checkpoints)."""
+        shapes = jax.eval_shape(jax.vmap(self.stage.init), self.keys())
+        return jax.tree_util.tree_map(
+            lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=self.sharding), shapes
+        )
+
+    def run_stage(self, state: TrainState, *, fused: bool = False) -> tuple[TrainState, dict[str, np.ndarray], dict[str, float]]:
+        """One stage for every run: ``(state, metrics [R] on the host, wall seconds per phase)``.
+
+        By default the four phases run as four programs, each timed to completion, so the metrics carry
+        the wall time of each phase; ``fused=True`` runs :attr:`Stage.step`, the whole stage as one
+        program, and reports only its total.
+        """
+        times: dict[str, float] = {}
+        metrics: dict[str, Any] = {}
+        t_stage = time.perf_counter()
+        if fused:
+            state, metrics = self._step(state, self.hparams)
+            jax.block_until_ready(state)
+        else:
+            for name, phase in zip(self.stage.phase_names, self._phases):
+                t0 = time.perf_counter()
+                state, m = phase(state, self.hparams)
+                jax.block_until_ready(state)
+                times[f"time_{name}"] = time.perf_counter() - t0
+                metrics.update(m)
+        times["time_stage"] = time.perf_counter() - t_stage
+        return state, jax.device_get(metrics), times

@@ -1,0 +1,106 @@
+"""Sweeps: one compiled program for seeds x hyperparameters, the same curves as separate runs."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from olbo_jax import config as cfg
+from olbo_jax.sweep import Sweep, devices_for
+
+from helpers import SMOKE, metrics, olbo, without_times
+
+
+def _train(**overrides):
+    """Metrics ``[stage] -> {name: [R]}`` of an in-process smoke sweep on swimmer (L1-MB-TRPO)."""
+    config = cfg.make_config("swimmer", "l1-mb-trpo", "smoke", **overrides)
+    sweep = Sweep(config)
+    state, out = sweep.init(), []
+    for _ in range(config.stages):
+        state, m, _ = sweep.run_stage(state)
+        out.append(m)
+    return sweep, out
+
+
+# Runs of one program are bit-reproducible (the resume test checks that). A run inside a vmapped sweep
+# and the same run alone are two programs whose batched matmuls round differently (~1 ulp: the first
+# real returns differ in the 7th digit), and training amplifies that stage by stage, as it amplifies any
+# perturbation. So the first stage's data and model must agree to float rounding (1e-4 relative; other
+# seeds differ in the first digit), and the rest closely.
+_ROUNDING = ("train_return", "model_holdout_loss_before", "model_train_loss", "model_holdout_loss", "imagined_return")
+
+
+def _assert_same_run(sweep_metrics, r, alone_metrics):
+    for key in _ROUNDING:
+        np.testing.assert_allclose(sweep_metrics[0][key][r], alone_metrics[0][key][0], rtol=1e-4, err_msg=key)
+    for stage in range(len(alone_metrics)):
+        np.testing.assert_allclose(sweep_metrics[stage]["eval_return"][r], alone_metrics[stage]["eval_return"][0],
+                                   atol=0.05, err_msg=f"eval_return, stage {stage}")
+        assert sweep_metrics[stage]["env_steps"][r] == alone_metrics[stage]["env_steps"][0]
+
+
+def test_a_seed_in_a_sweep_gets_the_curve_it_gets_alone():
+    sweep, many = _train(seeds=(0, 1, 2))
+    assert [r["seed"] for r in sweep.runs] == [0, 1, 2]
+    _, alone = _train(seeds=(1,))
+    _assert_same_run(many, 1, alone)
+    # and the seeds really differ, by far more than the tolerance
+    assert abs(many[0]["train_return"][0] - many[0]["train_return"][1]) > 1e-2 * abs(many[0]["train_return"][1])
+
+
+def test_a_hyperparameter_list_gives_each_value_its_own_run():
+    sweep, both = _train(model_lr=(1e-3, 3e-3))
+    assert [r["model_lr"] for r in sweep.runs] == [1e-3, 3e-3]
+    _, alone = _train(model_lr=(3e-3,))
+    _assert_same_run(both, 1, alone)
+    # the collected data is the same (same seed), the fitted models are not
+    assert both[0]["train_return"][0] == both[0]["train_return"][1]
+    assert abs(both[0]["model_train_loss"][0] - both[0]["model_train_loss"][1]) > 1e-4
+
+
+def test_a_stage_compiles_once():
+    config = cfg.make_config("swimmer", "l1-mb-trpo", "smoke", stages=1)
+    sweep = Sweep(config)
+    state = sweep.init()
+    for _ in range(2):
+        state, _, _ = sweep.run_stage(state)
+    assert all(p._cache_size() == 1 for p in sweep._phases)
+
+
+def test_devices_used_divide_the_sweep():
+    import jax
+
+    devs = [jax.devices()[0]] * 4  # only the count matters here
+    assert len(devices_for(4, devs)) == 4
+    assert len(devices_for(6, devs)) == 3
+    assert len(devices_for(5, devs)) == 1
+
+
+def test_four_host_devices_give_the_curves_of_one(tmp_path):
+    """Seeds 0-3 sharded one per device over 4 CPU devices = each seed alone on one device."""
+    out = tmp_path / "sharded"
+    proc = olbo(
+        "train", *SMOKE, "--algo", "l1-mb-trpo", "--seeds", "0", "1", "2", "3", "--out", str(out),
+        env={"XLA_FLAGS": "--xla_force_host_platform_device_count=4"},
+    )
+    assert proc.returncode == 0, proc.stderr
+    assert "4 run(s) on 4 cpu device(s)" in proc.stderr
+    assert len(json.loads((out / "config.json").read_text())["devices"]) == 4
+    sharded = without_times(metrics(out))
+    single = tmp_path / "single"
+    assert olbo("train", *SMOKE, "--algo", "l1-mb-trpo", "--seeds", "2", "--out", str(single)).returncode == 0
+    alone = without_times(metrics(single))
+    # each device runs a batch of one run; the partitioned program rounds a little differently from the
+    # unsharded one (seen: 1e-7 relative), so the curves agree to float rounding
+    mine = [r for r in sharded if r["seed"] == 2]
+    assert [r["stage"] for r in mine] == [a["stage"] for a in alone]
+    for s, a in zip(mine, alone):
+        for key, value in a.items():
+            if key == "run":
+                continue
+            if isinstance(value, float):
+                assert s[key] == pytest.approx(value, rel=1e-4, abs=1e-6), key
+            else:
+                assert s[key] == value, key

@@ -1,0 +1,140 @@
+"""``olbo train`` end to end on the smoke preset: every algorithm, the files, resume, refusals."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from pathlib import Path
+
+import pytest
+
+from olbo_jax.config import ALGOS, SWEEPABLE
+
+from helpers import SMOKE, metrics, olbo, without_times
+
+BASELINES = [a for a in ALGOS if a != "olbo"]
+_RUNS: dict[str, Path] = {}
+
+
+@pytest.fixture(scope="session")
+def smoke_run(tmp_path_factory):
+    """``algo -> run folder`` of a 2-stage smoke run of seed 0 (each trained once per session)."""
+
+    def get(algo: str) -> Path:
+        if algo not in _RUNS:
+            out = tmp_path_factory.mktemp(algo) / "run"
+            proc = olbo("train", *SMOKE, "--algo", algo, "--seeds", "0", "--out", str(out))
+            assert proc.returncode == 0, proc.stderr
+            _RUNS[algo] = out
+        return _RUNS[algo]
+
+    return get
+
+
+REQUIRED = {
+    "seed": int, "stage": int, "run": int, "env_steps": int, "eval_return": float, "train_return": float,
+    "trpo_kl": float, "trpo_surrogate_gain": float, "trpo_accepted": float, "time_stage": float,
+    "time_collect": float, "time_model": float, "time_policy": float, "time_eval": float,
+}
+MODEL_KEYS = {"model_train_loss": float, "model_holdout_loss": float, "imagined_return": float}
+
+
+@pytest.mark.parametrize("algo", BASELINES)
+def test_each_algorithm_trains_and_writes_its_files(smoke_run, algo):
+    out = smoke_run(algo)
+    meta = json.loads((out / "config.json").read_text())
+    assert meta["config"]["algo"] == algo and meta["config"]["env"] == "swimmer"
+    assert set(meta["versions"]) >= {"jax", "mujoco", "olbo_jax"}
+    assert meta["devices"]
+    rows = metrics(out)
+    assert [r["stage"] for r in rows] == [0, 1]
+    schema = dict(REQUIRED, **(MODEL_KEYS if algo != "mf-trpo" else {}))
+    for r in rows:
+        for key, typ in schema.items():
+            assert isinstance(r[key], typ), (key, r.get(key))
+        for name in SWEEPABLE:
+            assert isinstance(r[name], float)
+    steps = [r["env_steps"] for r in rows]
+    assert steps[0] > 0 and steps[1] == 2 * steps[0]  # every stage spends the same real budget
+    assert sorted(p.name for p in (out / "checkpoints").iterdir()) == ["1", "2"]
+
+
+def test_model_based_budget_is_the_papers(smoke_run):
+    rows = metrics(smoke_run("l1-mb-trpo"))
+    assert rows[0]["env_steps"] == 4 * 20  # smoke: 4 episodes of 20 steps a stage
+
+
+def test_resume_after_a_stop_equals_the_uninterrupted_run(smoke_run, tmp_path):
+    full = smoke_run("l1-mb-trpo")
+    out = tmp_path / "run"
+    assert olbo("train", *SMOKE, "--algo", "l1-mb-trpo", "--stages", "1", "--out", str(out)).returncode == 0
+    assert len(metrics(out)) == 1
+    proc = olbo("train", *SMOKE, "--algo", "l1-mb-trpo", "--stages", "2", "--out", str(out), "--resume")
+    assert proc.returncode == 0, proc.stderr
+    assert "resuming after stage 1" in proc.stderr
+    assert without_times(metrics(out)) == without_times(metrics(full))  # bit for bit on a CPU
+
+
+def _digest(folder: Path) -> dict[str, str]:
+    return {str(p.relative_to(folder)): hashlib.sha256(p.read_bytes()).hexdigest() for p in sorted(folder.rglob("*")) if p.is_file()}
+
+
+def test_a_folder_holding_a_run_is_refused_without_resume(smoke_run):
+    out = smoke_run("l1-mb-trpo")
+    before = _digest(out)
+    proc = olbo("train", *SMOKE, "--algo", "l1-mb-trpo", "--out", str(out))
+    assert proc.returncode == 2
+    assert proc.stderr.strip().count("\n") == 0 and "already holds a run" in proc.stderr
+    assert "Traceback" not in proc.stderr
+    assert _digest(out) == before
+
+
+@pytest.mark.parametrize(
+    "args, message",
+    [
+        (("--env", "ant"), "unknown env 'ant'"),
+        (("--algo", "ppo"), "unknown algorithm 'ppo'"),
+        (("--preset", "huge"), "unknown preset 'huge'"),
+        (("--stages", "-1"), "positive integer"),
+        (("--episodes-per-stage", "0"), "episodes-per-stage: must be positive"),
+        (("--max-kl", "abc"), "expected a number"),
+        (("--discount", "1.5"), "discount: must be in (0, 1)"),
+        (("--max-kl", "0"), "max-kl: must be > 0"),
+    ],
+)
+def test_bad_input_is_one_line_and_exit_2(tmp_path, args, message):
+    out = tmp_path / "run"
+    base = ["train", "--env", "swimmer", "--preset", "smoke", "--out", str(out)]
+    proc = olbo(*base, *args)
+    assert proc.returncode == 2, proc.stderr
+    assert message in proc.stderr
+    assert len(proc.stderr.strip().splitlines()) == 1 and "Traceback" not in proc.stderr
+    assert not out.exists()
+
+
+def test_resume_with_nothing_to_resume(tmp_path):
+    proc = olbo("train", *SMOKE, "--algo", "l1-mb-trpo", "--out", str(tmp_path / "none"), "--resume")
+    assert proc.returncode == 2 and "holds no run to resume" in proc.stderr
+
+
+def test_resume_that_contradicts_the_checkpoint_names_the_field(smoke_run):
+    out = smoke_run("l1-mb-trpo")
+    proc = olbo("train", *SMOKE, "--algo", "l2-mb-trpo", "--out", str(out), "--resume")
+    assert proc.returncode == 2
+    assert "algo is 'l1-mb-trpo' in the checkpoint" in proc.stderr
+
+
+def test_help_lists_every_option_with_its_default():
+    proc = olbo("train", "--help")
+    assert proc.returncode == 0
+    for option in ("--env", "--algo", "--preset", "--seeds", "--stages", "--out", "--resume", "--model-lr", "--max-kl",
+                   "--episodes-per-stage", "--trpo-iters-per-stage", "--ensemble-size"):
+        assert option in proc.stdout
+    assert "default: 0.001" in proc.stdout  # model-lr, E.4.2
+
+
+def test_plot_draws_a_png(smoke_run, tmp_path):
+    png = tmp_path / "curves.png"
+    proc = olbo("plot", str(smoke_run("l1-mb-trpo")), str(smoke_run("mf-trpo")), "--output", str(png))
+    assert proc.returncode == 0, proc.stderr
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and png.stat().st_size > 5000
