@@ -1,0 +1,183 @@
+"""The throughput suite: every figure against a baseline measured in the same process.
+
+    python -m benchmarks.throughput --out DIR            # the GPU run (about 9 minutes on one H100)
+    python -m benchmarks.throughput --small --out DIR    # a CPU-sized smoke of every section
+
+Sections, in priority order (each is skipped, and says so, when the time budget ``--budget`` would not
+let it finish):
+
+1. real-env steps/s of the vectorised rollout vs a raw ``vmap(mjx.step)`` loop (``rollout_throughput``);
+2. imagined model-steps/s vs a raw jnp MLP loop, with the FLOP rate, and 3. model-fitting gradient
+   steps/s at the paper's sizes (``dynamics_throughput``);
+4. TRPO iterations/s at batch 4000 (``trpo_throughput``);
+5. the wall time of a paper-preset stage, per algorithm and env, each phase, against the raw-MJX time of
+   the same real episodes (150 exploration + 10 evaluation episodes of 200 steps for HalfCheetah);
+6. sweep scaling: the stage time of 8 and 32 vmapped seeds against one;
+7. the compile time of the stage (first stage minus a steady one).
+
+Each section's rows go to ``DIR/throughput.jsonl`` as they finish; the summary table prints last.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import io
+import json
+import platform
+import statistics
+import sys
+import time
+from pathlib import Path
+
+import jax
+
+from benchmarks import dynamics_throughput, rollout_throughput, trpo_throughput
+
+
+class _Clock:
+    def __init__(self, budget: float):
+        self.t0, self.budget = time.perf_counter(), budget
+
+    def left(self) -> float:
+        return self.budget - (time.perf_counter() - self.t0)
+
+
+def _quiet(fn, *args):
+    """Runs a sub-benchmark's main, keeping its own table out of the log (its rows come back)."""
+    buf = io.StringIO()
+    with contextlib.redirect_stdout(buf):
+        rows = fn(*args)
+    return rows, buf.getvalue()
+
+
+def _raw_episodes_time(env_name: str, batches: list[int], steps: int, repeats: int = 3) -> float:
+    """Seconds a raw ``vmap(mjx.step)`` loop takes for each batch of ``steps`` env steps, summed."""
+    from olbo_jax import envs
+
+    env = envs.make(env_name, episode_length=steps)
+    total = 0.0
+    for b in batches:
+        run = rollout_throughput._raw_loop(env, b, steps)
+        total += rollout_throughput._time(run, jax.random.PRNGKey(0), repeats=repeats)
+    return total
+
+
+def stage_timing(env: str, algo: str, seeds: int, preset: str, **overrides) -> dict:
+    """First (compile + run) and steady stage times of ``seeds`` vmapped runs, per phase."""
+    from olbo_jax import config as cfg
+    from olbo_jax.sweep import Sweep
+
+    config = cfg.make_config(env, algo, preset, seeds=tuple(range(seeds)), stages=3, **overrides)
+    sweep = Sweep(config)
+    state = sweep.init()
+    jax.block_until_ready(state)
+    state, _, first = sweep.run_stage(state)
+    steady = []
+    for _ in range(2):
+        state, metrics, times = sweep.run_stage(state)
+        steady.append(times)
+    phases = {k: statistics.median(t[k] for t in steady) for k in steady[0]}
+    return {
+        "env": env, "algo": algo, "seeds": seeds, "preset": preset,
+        "first_stage_s": first["time_stage"], "compile_s": first["time_stage"] - phases["time_stage"],
+        **phases, "eval_return": float(metrics["eval_return"].mean()),
+    }
+
+
+def main(argv=None) -> list[dict]:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--out", type=Path, required=True)
+    p.add_argument("--budget", type=float, default=540.0, help="seconds for the whole suite")
+    p.add_argument("--small", action="store_true", help="CPU sizes everywhere (smoke preset stages)")
+    p.add_argument("--sections", nargs="+", type=int, default=[1, 2, 4, 5, 6])
+    args = p.parse_args(argv)
+    args.out.mkdir(parents=True, exist_ok=True)
+    log = open(args.out / "throughput.jsonl", "a")
+    clock = _Clock(args.budget)
+    dev = jax.devices()[0]
+    header = {
+        "section": "device", "device": dev.device_kind, "platform": dev.platform, "jax": jax.__version__,
+        "python": platform.python_version(), "date": time.strftime("%Y-%m-%d"), "argv": sys.argv,
+        "matmul_precision": str(jax.config.jax_default_matmul_precision),
+    }
+    rows: list[dict] = [header]
+    log.write(json.dumps(header) + "\n")
+    print(json.dumps(header), flush=True)
+
+    def record(section: str, items: list[dict]) -> None:
+        for item in items:
+            item = {"section": section, **item}
+            rows.append(item)
+            log.write(json.dumps(item) + "\n")
+            log.flush()
+            print(json.dumps(item), flush=True)
+
+    small = ["--small"] if args.small else []
+    preset = "smoke" if args.small else "paper"
+    plan = []
+    if 1 in args.sections:
+        plan.append(("1 rollout", 120, lambda: _quiet(rollout_throughput.main, small or ["--env", "halfcheetah", "--batch", "1024", "8192", "65536", "--steps", "50"])[0]))
+    if 2 in args.sections:
+        plan.append(("2-3 dynamics", 90, lambda: _quiet(dynamics_throughput.main, small)[0]))
+    if 4 in args.sections:
+        plan.append(("4 trpo", 60, lambda: _quiet(trpo_throughput.main, small or ["--parallel", "1", "32"])[0]))
+    stage_plan = [("halfcheetah", "l1-mb-trpo", 1)]
+    if 6 in args.sections:
+        stage_plan.append(("halfcheetah", "l1-mb-trpo", 32))
+    stage_plan += [("halfcheetah", "mf-trpo", 1), ("swimmer", "l1-mb-trpo", 1)]
+    if 6 in args.sections:
+        stage_plan.append(("halfcheetah", "l1-mb-trpo", 8))
+    if 5 in args.sections and not args.small:
+        plan.append(("5 raw MJX of the stage's episodes", 60, lambda: [{
+            "env": "halfcheetah", "raw_mjx_s": _raw_episodes_time("halfcheetah", [150, 10], 200),
+            "what": "150 + 10 episodes of 200 steps, raw vmap(mjx.step)"}]))
+    for env, algo, seeds in stage_plan:
+        if 5 in args.sections or seeds > 1:
+            section = f"{'6 sweep' if seeds > 1 else '5 stage'} {algo} {env} x{seeds}"
+            plan.append((section, 150, lambda env=env, algo=algo, seeds=seeds: [stage_timing(env, algo, seeds, preset)]))
+    for name, need, fn in plan:
+        if clock.left() < need:
+            record(name, [{"skipped": f"{clock.left():.0f} s left, about {need} s needed"}])
+            continue
+        t0 = time.perf_counter()
+        try:
+            items = fn()
+        except Exception as err:  # a benchmark section failing must not lose the others
+            items = [{"error": f"{type(err).__name__}: {str(err)[:300]}"}]
+        record(name, [dict(i, section_s=round(time.perf_counter() - t0, 1)) for i in items])
+    log.close()
+    print("\n" + summary(rows))
+    return rows
+
+
+def summary(rows: list[dict]) -> str:
+    """Markdown tables of the suite's rows."""
+    lines = []
+    head = rows[0]
+    lines.append(f"device: {head['device']} ({head['platform']}), jax {head['jax']}, {head['date']}")
+    r1 = [r for r in rows if r["section"] == "1 rollout" and "ratio" in r]
+    if r1:
+        lines += ["", "| env | batch | raw vmap(mjx.step) steps/s | olbo_jax rollout steps/s | ratio |", "|---|---|---|---|---|"]
+        lines += [f"| {r['env']} | {r['batch']} | {r['raw_sps']:,.0f} | {r['ours_sps']:,.0f} | {r['ratio']:.2f} |" for r in r1]
+    stages = [r for r in rows if r["section"].startswith(("5 stage", "6 sweep")) and "time_stage" in r]
+    if stages:
+        lines += ["", "| env | algo | seeds | stage s | collect | model | policy | eval | compile s | eval return |",
+                  "|---|---|---|---|---|---|---|---|---|---|"]
+        for r in stages:
+            lines.append(
+                f"| {r['env']} | {r['algo']} | {r['seeds']} | {r['time_stage']:.2f} | {r.get('time_collect', 0):.2f} | "
+                f"{r.get('time_model', 0):.2f} | {r.get('time_policy', 0):.2f} | {r.get('time_eval', 0):.2f} | "
+                f"{r['compile_s']:.0f} | {r['eval_return']:.1f} |"
+            )
+    raw = [r for r in rows if "raw_mjx_s" in r]
+    if raw:
+        lines.append(f"\nraw MJX time of the HalfCheetah stage's real episodes: {raw[0]['raw_mjx_s']:.2f} s")
+    other = [r for r in rows if r["section"] in ("2-3 dynamics", "4 trpo") or "skipped" in r or "error" in r]
+    if other:
+        lines += ["", "other rows:"] + [json.dumps(r) for r in other]
+    return "\n".join(lines)
+
+
+if __name__ == "__main__":
+    main()
