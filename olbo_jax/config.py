@@ -36,6 +36,10 @@ SWEEPABLE = (
     "cg_damping",
     "ou_theta",
     "ou_sigma",
+    "kl_radius",
+    "dg_coef",
+    "dg_critic_lr",
+    "dg_tau",
 )
 
 
@@ -76,6 +80,19 @@ class Config:
     cg_iters: int = 10
     max_backtracks: int = 15
 
+    # OLBO (section 5, appendix E.1): warm start, then the alternation of model steps and joint TRPO steps
+    warmup_stages: int = 3  # stages of L1-MB-TRPO before the joint phase ("9e4 steps", section 5)
+    olbo_model_steps: int = 40  # L1 model steps on real data per round
+    olbo_trpo_steps: int = 10  # TRPO steps on pi~ = (pi, M) per round
+    olbo_trpo_iters_per_stage: int = 800  # TRPO steps of a joint stage in all (80 rounds)
+    olbo_policy_kl: bool = False  # also enforce d_KL(pi, pi_k) <= kl_radius, eq. (4.3) (the paper drops it)
+    model_std_init: float = 0.1  # initial std of pi~'s model noise, in normalised-delta units
+
+    # the critic of the discrepancy bound D^G (eq. (4.8), E.3); off while every dg_coef is 0
+    dg_critic_hidden: tuple[int, ...] = (100, 100)  # E.3
+    dg_critic_stages: int = 3  # the critic trains in stages < this, then is frozen and D^G joins the loss
+    dg_critic_steps: int = 1  # TD(0) steps per imagined TRPO batch
+
     # sweepable numeric hyperparameters
     model_lr: tuple[float, ...] = (1e-3,)
     max_kl: tuple[float, ...] = (0.01,)
@@ -84,6 +101,10 @@ class Config:
     cg_damping: tuple[float, ...] = (1e-5,)
     ou_theta: tuple[float, ...] = (0.15,)
     ou_sigma: tuple[float, ...] = (0.3,)
+    kl_radius: tuple[float, ...] = (0.1,)  # delta of eqs. (4.3), (4.8); sqrt(max_kl): one TRPO step's KL
+    dg_coef: tuple[float, ...] = (0.0,)  # weight of D^G in the model loss (the paper: 1e-3); 0 is off
+    dg_critic_lr: tuple[float, ...] = (1e-3,)  # Adam, DDPG's critic rate
+    dg_tau: tuple[float, ...] = (1e-5,)  # target soft update: DDPG's 1e-3, 100 times slower (section 5)
 
     # host loop
     checkpoint_every: int = 1
@@ -101,6 +122,20 @@ class Config:
     @property
     def is_model_based(self) -> bool:
         return self.algo != "mf-trpo"
+
+    @property
+    def is_olbo(self) -> bool:
+        return self.algo == "olbo"
+
+    @property
+    def uses_discrepancy(self) -> bool:
+        """D^G is on (a static check): some ``dg_coef`` is non-zero and the algorithm has a model."""
+        return self.is_model_based and any(v != 0 for v in self.dg_coef)
+
+    @property
+    def olbo_rounds(self) -> int:
+        """OLBO: (model steps, TRPO steps) rounds of a joint stage, ``800 / 10 = 80`` (section 5)."""
+        return self.olbo_trpo_iters_per_stage // self.olbo_trpo_steps
 
     @property
     def model_norm(self) -> str:
@@ -148,6 +183,10 @@ class HParams:
     cg_damping: jnp.ndarray
     ou_theta: jnp.ndarray
     ou_sigma: jnp.ndarray
+    kl_radius: jnp.ndarray
+    dg_coef: jnp.ndarray
+    dg_critic_lr: jnp.ndarray
+    dg_tau: jnp.ndarray
 
 
 def sweep_runs(config: Config) -> list[dict[str, Any]]:
@@ -187,6 +226,12 @@ _SMOKE = dict(
     imagine_horizon=20,
     cg_iters=5,
     max_backtracks=5,
+    # OLBO reaches its joint phase at the second stage; the D^G critic is frozen after the first
+    warmup_stages=1,
+    olbo_model_steps=2,
+    olbo_trpo_steps=2,
+    olbo_trpo_iters_per_stage=4,
+    dg_critic_stages=1,
 )
 
 
@@ -215,7 +260,7 @@ def make_config(env: str, algo: str, preset: str = "paper", **overrides: Any) ->
     for name in SWEEPABLE:
         if name in values and not isinstance(values[name], (tuple, list)):
             values[name] = (values[name],)
-    for name in ("seeds", "model_hidden", "policy_hidden", *SWEEPABLE):
+    for name in ("seeds", "model_hidden", "policy_hidden", "dg_critic_hidden", *SWEEPABLE):
         if name in values:
             values[name] = tuple(values[name])
     config = Config(env=env, algo=algo, preset=preset, **values)
@@ -242,6 +287,7 @@ def validate(config: Config) -> None:
         "stages", "episodes_per_stage", "episode_length", "buffer_stages", "eval_episodes", "ensemble_size",
         "model_batch_size", "model_loss_horizon", "trpo_iters_per_stage", "trpo_batch_size",
         "imagine_horizon", "cg_iters", "max_backtracks", "checkpoint_every", "keep_checkpoints",
+        "olbo_model_steps", "olbo_trpo_steps", "olbo_trpo_iters_per_stage", "dg_critic_steps",
     )
     for name in positive:
         _require(getattr(config, name) > 0, name, f"must be positive, got {getattr(config, name)}")
@@ -250,7 +296,22 @@ def validate(config: Config) -> None:
     _require(len(set(config.seeds)) == len(config.seeds), "seeds", "seeds must be distinct")
     for s in config.seeds:
         _require(isinstance(s, int) and not isinstance(s, bool) and 0 <= s < 2**31, "seeds", f"seeds are integers in [0, 2^31), got {s!r}")
-    for name in ("model_hidden", "policy_hidden"):
+    _require(
+        config.is_model_based or all(v == 0 for v in config.dg_coef),
+        "dg_coef", "the discrepancy loss needs a model-based algorithm, not mf-trpo",
+    )
+    for name in ("warmup_stages", "dg_critic_stages"):
+        _require(getattr(config, name) >= 0, name, f"must be >= 0, got {getattr(config, name)}")
+    _require(
+        config.olbo_trpo_iters_per_stage % config.olbo_trpo_steps == 0,
+        "olbo_trpo_iters_per_stage",
+        f"must be a multiple of olbo-trpo-steps ({config.olbo_trpo_steps}), got {config.olbo_trpo_iters_per_stage}",
+    )
+    _require(
+        math.isfinite(config.model_std_init) and config.model_std_init > 0,
+        "model_std_init", f"must be > 0, got {config.model_std_init}",
+    )
+    for name in ("model_hidden", "policy_hidden", "dg_critic_hidden"):
         sizes = getattr(config, name)
         _require(len(sizes) > 0 and all(isinstance(h, int) and h > 0 for h in sizes), name, f"positive layer sizes, got {sizes}")
     _require(config.imagine_member in ("random", "fixed"), "imagine_member", "one of random, fixed")
@@ -272,6 +333,10 @@ def validate(config: Config) -> None:
         "cg_damping": (lambda v: v >= 0, ">= 0"),
         "ou_theta": (lambda v: v > 0, "> 0"),
         "ou_sigma": (lambda v: v >= 0, ">= 0"),
+        "kl_radius": (lambda v: v > 0, "> 0"),
+        "dg_coef": (lambda v: v >= 0, ">= 0"),
+        "dg_critic_lr": (lambda v: v > 0, "> 0"),
+        "dg_tau": (lambda v: 0 <= v <= 1, "in [0, 1]"),
     }
     for name, (ok, text) in ranges.items():
         values = getattr(config, name)

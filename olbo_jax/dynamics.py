@@ -447,6 +447,7 @@ def fit(
     *,
     config: DynamicsConfig,
     num_steps: int,
+    extra_loss: Callable[[Params, Normaliser, Transition], jax.Array] | None = None,
 ) -> tuple[DynamicsState, dict[str, jax.Array]]:
     """``num_steps`` Adam steps on the ensemble over the buffer's training slots (E.4.2).
 
@@ -463,6 +464,8 @@ def fit(
     Args:
       buf: a :class:`~olbo_jax.buffer.ReplayBuffer` of :class:`Transition` (leaves ``[capacity, ...]``).
       num_steps: gradient steps (:func:`fit_steps`).
+      extra_loss: ``(params, normaliser, batch [E, B, H, ...]) -> scalar`` added to the objective (e.g. the
+        discrepancy term of eq. (4.8), :func:`olbo_jax.discrepancy.dg_loss`); ``None`` adds nothing.
     Returns:
       ``(state, metrics)``; metrics: ``train_loss`` ``[E]`` (mean over the last tenth of the steps),
       ``train_loss_mean``, ``holdout_loss`` ``[E]``, ``holdout_loss_mean``, ``holdout_loss_before`` ``[E]``
@@ -486,7 +489,8 @@ def fit(
 
     def objective(params, batch):
         losses = model_loss(params, normaliser, batch, config.norm)
-        return losses.sum(), losses
+        total = losses.sum() if extra_loss is None else losses.sum() + extra_loss(params, normaliser, batch)
+        return total, losses
 
     def step(carry, k):
         params, opt_state = carry

@@ -15,6 +15,21 @@ The algorithms are configurations of this one stage (``config.algo``): ``mse-``,
 ``l2-mb-trpo`` differ only in the model loss's norm; ``mf-trpo`` has no model and spends the same real
 sample budget on TRPO steps over real batches (:mod:`olbo_jax.mf_trpo`).
 
+``olbo`` (section 5) is L1-MB-TRPO for its first ``warmup_stages`` stages (3); from then on phase 3 is the
+joint phase: ``olbo_trpo_iters_per_stage / olbo_trpo_steps`` rounds (800 / 10 = 80) of
+``olbo_model_steps`` (40) Adam steps of the model's L1 loss on real minibatches, then ``olbo_trpo_steps``
+(10) TRPO steps of the augmented policy ``pi~ = (pi, M)`` of appendix E.1 (:mod:`olbo_jax.augmented`) on
+its own imagined rollouts, which move the policy, the model and the model's noise together. Phase 2 (the
+full fit) still runs in joint stages: it first fits the model, as moved by the last stage's joint steps, to
+the newly collected data, and the alternation starts from there. The choice of phase 3 is a ``lax.cond`` on
+the traced stage counter, so a sweep stays one program (vmapped, XLA evaluates both branches).
+
+D^G (eq. (4.8), :mod:`olbo_jax.discrepancy`), for any model-based algorithm with a non-zero ``dg_coef``: a
+critic ``V`` is trained on the imagined batches of phase 3 during the first ``dg_critic_stages`` stages and
+frozen after; from then on ``dg_coef * D^G`` joins the model's loss in phase 2 (and in OLBO's model steps).
+Phase 2 reports ``dg_eps1``, ``dg_eps_max``, ``dg_bound`` and the norm bound of eq. (4.2), ``norm_bound``.
+With every ``dg_coef`` 0 (a static check) there is no critic and the programs are the baselines'.
+
 :func:`make_stage` builds per-run pure functions ``phase(state, hparams) -> (state, metrics)``;
 ``step`` is their composition, the whole stage as one program. :mod:`olbo_jax.sweep` vmaps them over
 runs. Nothing leaves the device inside a phase.
@@ -27,9 +42,12 @@ from typing import Any, Callable, NamedTuple
 
 import jax
 import jax.numpy as jnp
+import optax
 from flax import struct
 
+from olbo_jax import augmented
 from olbo_jax import buffer as buffer_lib
+from olbo_jax import discrepancy
 from olbo_jax import dynamics
 from olbo_jax import mf_trpo
 from olbo_jax import policy as pol
@@ -46,7 +64,10 @@ class TrainState:
     """Everything one run carries from stage to stage (a checkpoint saves all of it).
 
     ``model`` and ``buffer`` are ``None`` for ``mf-trpo``. ``stage`` counts completed stages and
-    ``env_steps`` the real steps collected (evaluation excluded).
+    ``env_steps`` the real steps collected (evaluation excluded). ``model_log_std`` (``[obs_dim]``, the
+    model's noise of the augmented policy, appendix E.1) is ``None`` but for ``olbo``; ``critic`` (the
+    ``V`` of the bound D^G, eq. (4.8)) is ``None`` unless some ``dg_coef`` is non-zero. ``None`` fields are
+    empty pytrees: the baselines' states, programs and checkpoints are those they had without them.
     """
 
     policy: pol.PolicyParams
@@ -58,6 +79,8 @@ class TrainState:
     key: jax.Array
     stage: jax.Array
     env_steps: jax.Array
+    model_log_std: jax.Array | None = None
+    critic: discrepancy.CriticState | None = None
 
 
 class Stage(NamedTuple):
@@ -108,6 +131,16 @@ def _all_finite(tree) -> jax.Array:
     return jnp.all(jnp.stack(leaves)) if leaves else jnp.array(True)
 
 
+def _advantages(state: TrainState, batch: rollout.Transition, hp: HParams) -> tuple[jax.Array, jax.Array, jax.Array]:
+    """``(baseline features, normalised GAE advantages, discounted returns)`` of a batch ``[N, T, ...]``."""
+    norm = state.obs_norm
+    features = pol.baseline_features((batch.obs - norm.mean) / norm.std)
+    values = pol.baseline_predict(state.baseline, features)
+    adv = trpo_lib.gae_advantages(batch.reward, values, batch.done, discount=hp.discount, gae_lambda=hp.gae_lambda)
+    returns = trpo_lib.discounted_returns(batch.reward, batch.done, discount=hp.discount)
+    return features, trpo_lib.normalize_advantages(adv), returns
+
+
 def trpo_batch_update(
     state: TrainState,
     batch: rollout.Transition,
@@ -122,12 +155,9 @@ def trpo_batch_update(
     step; then the baseline is refitted to this batch's discounted returns.
     """
     norm = state.obs_norm
-    features = pol.baseline_features((batch.obs - norm.mean) / norm.std)
-    values = pol.baseline_predict(state.baseline, features)
-    adv = trpo_lib.gae_advantages(batch.reward, values, batch.done, discount=hp.discount, gae_lambda=hp.gae_lambda)
-    returns = trpo_lib.discounted_returns(batch.reward, batch.done, discount=hp.discount)
+    features, adv, returns = _advantages(state, batch, hp)
     surrogate_fn, kl_fn = pol.trpo_objectives(
-        state.policy, norm, batch.obs, batch.action, trpo_lib.normalize_advantages(adv), clipped_actions=clipped_actions
+        state.policy, norm, batch.obs, batch.action, adv, clipped_actions=clipped_actions
     )
     params, trpo_state, info = optimizer.update(
         state.trpo_state, state.policy, surrogate_fn=surrogate_fn, kl_fn=kl_fn, hparams=_trpo_hparams(hp)
@@ -151,6 +181,7 @@ class _Setup(NamedTuple):
     policy_config: pol.GaussianMLPPolicy
     dyn_config: dynamics.DynamicsConfig | None
     fit_steps: int
+    use_dg: bool = False  # config.uses_discrepancy: the critic and the D^G term exist
 
 
 def _init(s: _Setup, key: jax.Array) -> TrainState:
@@ -168,6 +199,13 @@ def _init(s: _Setup, key: jax.Array) -> TrainState:
             done=jnp.zeros(()),
         )
         buf = buffer_lib.init(example, config.buffer_capacity)
+    log_std = augmented.model_log_std_init(env.observation_size, config.model_std_init) if config.is_olbo else None
+    # the critic's key is folded out of the run's key, so the rest of the run draws what the baseline draws
+    critic = (
+        discrepancy.critic_init(jax.random.fold_in(k_model, 1), env.observation_size, config.dg_critic_hidden)
+        if s.use_dg
+        else None
+    )
     return TrainState(
         policy=params,
         obs_norm=pol.normalizer_init(env.observation_size),
@@ -178,6 +216,8 @@ def _init(s: _Setup, key: jax.Array) -> TrainState:
         key=key,
         stage=jnp.zeros((), jnp.int32),
         env_steps=jnp.zeros((), jnp.int32),
+        model_log_std=log_std,
+        critic=critic,
     )
 
 
@@ -206,14 +246,32 @@ def _collect(s: _Setup, state: TrainState, hp: HParams) -> tuple[TrainState, Met
     return state, {"train_return": rollout.episode_returns(batch).mean()}
 
 
+def _dg_extra_loss(s: _Setup, state: TrainState, hp: HParams):
+    """The D^G term of the model objective (eq. (4.8)), or ``None`` when D^G is off (a static choice).
+
+    Weighted by ``dg_coef`` once the critic is frozen (stage >= ``dg_critic_stages``, section 5), by 0
+    before: a traced switch.
+    """
+    if not s.use_dg:
+        return None
+    coef = hp.dg_coef * (state.stage >= s.config.dg_critic_stages).astype(jnp.float32)
+    return functools.partial(
+        discrepancy.dg_loss, state.critic, discount=hp.discount, delta=hp.kl_radius, coef=coef
+    )
+
+
 def _fit_model(s: _Setup, state: TrainState, hp: HParams) -> tuple[TrainState, Metrics]:
-    """Phase 2: the ensemble on the buffer with the algorithm's norm (section 4.1, E.4.2)."""
+    """Phase 2: the ensemble on the buffer with the algorithm's norm (section 4.1, E.4.2), plus D^G if on.
+
+    With D^G on, the bounds (eqs. (4.7), (4.8), (4.2)) of the fitted model are measured on
+    ``model_batch_size`` real transitions drawn from the buffer.
+    """
     if not s.config.is_model_based:
         return state, {}
     state, key = _split(state)
     model, m = dynamics.fit(
         state.model, state.buffer, key, dynamics.FitHParams(learning_rate=hp.model_lr),
-        config=s.dyn_config, num_steps=s.fit_steps,
+        config=s.dyn_config, num_steps=s.fit_steps, extra_loss=_dg_extra_loss(s, state, hp),
     )
     metrics = {
         "model_train_loss": m["train_loss_mean"],
@@ -221,6 +279,12 @@ def _fit_model(s: _Setup, state: TrainState, hp: HParams) -> tuple[TrainState, M
         "model_holdout_loss_before": m["holdout_loss_before_mean"],
         "finite_model": _all_finite(model.params),
     }
+    if s.use_dg:
+        real = buffer_lib.sample(state.buffer, jax.random.fold_in(key, 1), s.config.model_batch_size)
+        metrics.update(discrepancy.bound_metrics(
+            state.critic, model.params, model.normaliser, real, discount=hp.discount, delta=hp.kl_radius
+        ))
+        metrics["dg_active"] = (state.stage >= s.config.dg_critic_stages).astype(jnp.float32)
     return state.replace(model=model), metrics
 
 
@@ -234,7 +298,23 @@ def _imagined_iteration(s: _Setup, hp: HParams, state: TrainState, _) -> tuple[T
         s.env.reward, start, k_imagine, horizon=s.config.imagine_horizon, member_mode=s.config.imagine_member,
     )
     # imagined actions are the Gaussian samples themselves (the model sees them clipped)
-    return trpo_batch_update(state, batch, hp, s.optimizer, clipped_actions=False)
+    state, metrics = trpo_batch_update(state, batch, hp, s.optimizer, clipped_actions=False)
+    return _train_critic(s, hp, state, batch, metrics)
+
+
+def _train_critic(s: _Setup, hp: HParams, state: TrainState, batch: rollout.Transition, metrics: Metrics):
+    """D^G's critic: ``dg_critic_steps`` TD(0) steps on an imagined batch while stage < ``dg_critic_stages``."""
+    if not s.use_dg:
+        return state, metrics
+    critic, losses = state.critic, []
+    active = state.stage < s.config.dg_critic_stages
+    for _ in range(s.config.dg_critic_steps):  # small and static
+        critic, loss = discrepancy.critic_update(
+            critic, batch, state.model.normaliser, discount=hp.discount, learning_rate=hp.dg_critic_lr,
+            tau=hp.dg_tau, active=active,
+        )
+        losses.append(loss)
+    return state.replace(critic=critic), {**metrics, "dg_critic_loss": jnp.stack(losses).mean()}
 
 
 def _real_iteration(s: _Setup, hp: HParams, state: TrainState, _) -> tuple[TrainState, Metrics]:
@@ -263,18 +343,143 @@ def _real_iteration(s: _Setup, hp: HParams, state: TrainState, _) -> tuple[Train
     return state, metrics
 
 
-def _improve_policy(s: _Setup, state: TrainState, hp: HParams) -> tuple[TrainState, Metrics]:
-    """Phase 3: TRPO iterations, on imagined batches (model-based) or real ones (mf-trpo)."""
+def _iteration_metrics(m: Metrics, model_based: bool) -> Metrics:
+    """Means over a phase's TRPO iterations: ``trpo_*``, the batch return, ``dg_*`` and ``olbo_*`` as named."""
+    metrics = {(k if k.startswith(("dg_", "olbo_")) else f"trpo_{k}"): v.mean() for k, v in m.items() if k != "batch_return"}
+    # model-based: the return of imagined batches; mf-trpo: of the real batches (its exploration)
+    metrics["imagined_return" if model_based else "train_return"] = m["batch_return"].mean()
+    return metrics
+
+
+def _policy_phase(s: _Setup, hp: HParams, state: TrainState) -> tuple[TrainState, Metrics]:
+    """TRPO iterations of the policy alone, on imagined batches (model-based) or real ones (mf-trpo)."""
     if s.config.is_model_based:
         body, length = functools.partial(_imagined_iteration, s, hp), s.config.trpo_iters_per_stage
     else:
         body, length = functools.partial(_real_iteration, s, hp), s.config.mf_iters_per_stage
     state, m = jax.lax.scan(body, state, None, length=length)
-    metrics = {f"trpo_{k}": v.mean() for k, v in m.items() if k != "batch_return"}
-    # model-based: the return of imagined batches; mf-trpo: of the real batches (its exploration)
-    metrics["imagined_return" if s.config.is_model_based else "train_return"] = m["batch_return"].mean()
+    metrics = _iteration_metrics(m, s.config.is_model_based)
     metrics["finite_policy"] = _all_finite(state.policy)
     return state, metrics
+
+
+# --- OLBO's joint phase (section 5, appendix E.1) --------------------------------------------------------
+
+# metrics only the joint phase measures; a warm-start stage reports them as 0 (the keys of every stage agree)
+_JOINT_ONLY = ("olbo_policy_kl", "olbo_model_kl", "olbo_policy_dkl", "olbo_model_loss", "olbo_joint")
+
+
+def _model_objective(params, normaliser, batch, *, norm, extra_loss):
+    losses = dynamics.model_loss(params, normaliser, batch, norm)
+    total = losses.sum() if extra_loss is None else losses.sum() + extra_loss(params, normaliser, batch)
+    return total, losses
+
+
+def _model_step(s: _Setup, hp: HParams, slots: tuple[jax.Array, jax.Array], state: TrainState, _) -> tuple[TrainState, jax.Array]:
+    """One Adam step of the model's L1 loss (+ D^G if on) on a real minibatch ``[E, B, H, ...]``.
+
+    The alternation's model-learning step ("minimising the term D(M, pi) with respect to the model
+    stochastically", section 5): each member draws ``model_batch_size`` windows uniformly, with
+    replacement, from the buffer's training slots (``slots``: their indices, and how many). Same Adam
+    state and traced learning rate as :func:`olbo_jax.dynamics.fit`. Returns the members' mean loss.
+    """
+    state, key = _split(state)
+    index, count = slots
+    cfg = s.dyn_config
+    start = index[jax.random.randint(key, (cfg.ensemble_size, cfg.batch_size), 0, count)]  # [E, B]
+    window = (start[..., None] + jnp.arange(cfg.horizon_h)) % state.buffer.capacity
+    batch = jax.tree_util.tree_map(lambda d: d[window], state.buffer.data)
+    objective = functools.partial(_model_objective, norm=cfg.norm, extra_loss=_dg_extra_loss(s, state, hp))
+    model = state.model
+    grads, losses = jax.grad(objective, has_aux=True)(model.params, model.normaliser, batch)
+    updates, opt_state = optax.scale_by_adam().update(grads, model.opt_state, model.params)
+    params = jax.tree_util.tree_map(lambda p, u: p - hp.model_lr * u, model.params, updates)
+    return state.replace(model=model.replace(params=params, opt_state=opt_state)), losses.mean()
+
+
+def _joint_iteration(s: _Setup, hp: HParams, policy_ref: pol.PolicyParams, state: TrainState, _) -> tuple[TrainState, Metrics]:
+    """One TRPO step of ``pi~ = (pi, M)`` jointly (appendix E.1) on a fresh batch of its own rollouts."""
+    state, key = _split(state)
+    k_start, k_imagine = jax.random.split(key)
+    start = dynamics.sample_start_obs(state.buffer, k_start, s.config.imagined_trajectories)
+    params = augmented.AugmentedParams(state.policy, state.model.params, state.model_log_std)
+    normaliser = state.model.normaliser
+    batch, member = augmented.imagine(
+        params, state.obs_norm, normaliser, s.env.reward, start, k_imagine,
+        horizon=s.config.imagine_horizon, member_mode=s.config.imagine_member,
+    )
+    features, adv, returns = _advantages(state, batch, hp)
+    surrogate_fn, kl_fn = augmented.trpo_objectives(
+        params, state.obs_norm, normaliser, batch, member, adv,
+        policy_ref=policy_ref if s.config.olbo_policy_kl else None, delta=hp.kl_radius,
+    )
+    new, trpo_state, info = s.optimizer.update(
+        state.trpo_state, params, surrogate_fn=surrogate_fn, kl_fn=kl_fn, hparams=_trpo_hparams(hp)
+    )
+    policy_kl, model_kl = augmented.kl_parts(params, new, state.obs_norm, normaliser, batch.obs, batch.action, member)
+    state = state.replace(
+        policy=new.policy, model=state.model.replace(params=new.model), model_log_std=new.model_log_std,
+        baseline=pol.baseline_fit(features, returns), trpo_state=trpo_state,
+    )
+    metrics = {
+        "batch_return": rollout.episode_returns(batch).mean(),
+        "kl": info.kl_after,
+        "surrogate_gain": info.surrogate_after - info.surrogate_before,
+        "accepted": info.accepted.astype(jnp.float32),
+        "olbo_policy_kl": policy_kl,
+        "olbo_model_kl": model_kl,
+        "olbo_policy_dkl": jnp.sqrt(jnp.maximum(  # d_KL(pi, pi_k) of eq. (4.3); rounding can make the KL -0
+            augmented.policy_neighbourhood_kl(new.policy, policy_ref, state.obs_norm, batch.obs), 0.0)),
+    }
+    return _train_critic(s, hp, state, batch, metrics)
+
+
+def _joint_round(s: _Setup, hp: HParams, policy_ref, slots, state: TrainState, _) -> tuple[TrainState, Metrics]:
+    """``olbo_model_steps`` model-learning steps on real data, then ``olbo_trpo_steps`` joint TRPO steps."""
+    state, losses = jax.lax.scan(functools.partial(_model_step, s, hp, slots), state, None, length=s.config.olbo_model_steps)
+    state, m = jax.lax.scan(
+        functools.partial(_joint_iteration, s, hp, policy_ref), state, None, length=s.config.olbo_trpo_steps
+    )
+    return state, {"olbo_model_loss": losses.mean(), **{k: v.mean() for k, v in m.items()}}
+
+
+def _joint_phase(s: _Setup, hp: HParams, state: TrainState) -> tuple[TrainState, Metrics]:
+    """OLBO's policy phase after the warm start: ``olbo_rounds`` rounds of :func:`_joint_round` (section 5).
+
+    ``800 / 10 = 80`` rounds of (40 model steps, 10 TRPO steps on ``pi~``) at the paper's sizes. The policy
+    at the phase's start is ``pi_k``, the centre of the optional neighbourhood of eq. (4.3).
+    """
+    eligible = dynamics.window_starts(state.buffer, s.dyn_config)
+    slots = (jnp.nonzero(eligible, size=eligible.shape[0], fill_value=0)[0], jnp.maximum(eligible.sum(), 1))
+    body = functools.partial(_joint_round, s, hp, state.policy, slots)
+    state, m = jax.lax.scan(body, state, None, length=s.config.olbo_rounds)
+    metrics = _iteration_metrics(m, True)
+    metrics.update(olbo_joint=jnp.ones(()), finite_policy=_all_finite((state.policy, state.model.params, state.model_log_std)))
+    return state, metrics
+
+
+def _warmup_phase(s: _Setup, hp: HParams, state: TrainState) -> tuple[TrainState, Metrics]:
+    """OLBO's warm start: exactly L1-MB-TRPO's policy phase; the joint-only metrics are 0."""
+    state, metrics = _policy_phase(s, hp, state)
+    return state, {**metrics, **{k: jnp.zeros(()) for k in _JOINT_ONLY}}
+
+
+def _improve_policy(s: _Setup, state: TrainState, hp: HParams) -> tuple[TrainState, Metrics]:
+    """Phase 3: TRPO iterations, on imagined batches (model-based) or real ones (mf-trpo).
+
+    OLBO: stages ``< warmup_stages`` run L1-MB-TRPO's phase, later ones the joint phase; the choice is a
+    ``lax.cond`` on the traced stage counter, so both are one program (under ``vmap`` the counter is
+    batched and XLA evaluates both branches, selecting per run).
+    """
+    if not s.config.is_olbo:
+        return _policy_phase(s, hp, state)
+    state, metrics = jax.lax.cond(
+        state.stage < s.config.warmup_stages,
+        functools.partial(_warmup_phase, s, hp),
+        functools.partial(_joint_phase, s, hp),
+        state,
+    )
+    return state, {**metrics, "olbo_model_std": jnp.exp(state.model_log_std).mean()}
 
 
 def _evaluate(s: _Setup, state: TrainState, hp: HParams) -> tuple[TrainState, Metrics]:
@@ -309,6 +514,7 @@ def make_stage(config: Config, env) -> Stage:
         optimizer=trpo_lib.trpo(cg_iters=config.cg_iters, max_backtracks=config.max_backtracks),
         policy_config=pol.GaussianMLPPolicy(hidden=config.policy_hidden),
         dyn_config=dynamics_config(config, env) if model_based else None,
+        use_dg=config.uses_discrepancy,
         fit_steps=(
             dynamics.fit_steps(config.steps_per_stage, config.model_batch_size, config.model_epochs_first_stage)
             if model_based

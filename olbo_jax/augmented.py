@@ -1,0 +1,256 @@
+"""The reduction of appendix E.1: the augmented policy ``pi~ = (pi, M)`` that TRPO optimises as one policy.
+
+Algorithm 1 maximises ``V^{pi, M}`` over the policy *and* the model. Appendix E.1 turns that into a
+standard RL problem: enlarge the action space to ``A~ = A x S`` and let
+
+    pi~(s) = (pi(s), M(s, pi(s)))        M~(s, a~) = a~_S                                  (E.1), (E.2)
+
+so the environment ``M~`` only reads the next state off the action. ``(M~, pi~)`` visits the same states
+as ``(M, pi)``; optimising ``pi~`` in the fixed ``M~`` optimises ``(pi, M)``.
+
+Here the model is made stochastic by a Gaussian output head with a state-independent, learned log-std in
+the model's normalised-delta space (:func:`olbo_jax.dynamics.log_prob`):
+
+    s' = s + delta_mean + delta_std * (z_k(s, clip(a)) + exp(log_std) * eps),   eps ~ N(0, I)
+
+with ``z_k`` the network output of ensemble member ``k``. The member is part of the augmented action:
+``a~ = (a, k, s')`` with ``k`` drawn uniformly (a fresh draw per step, or one per trajectory, as
+``imagine_member``) independently of the parameters, so
+
+    log pi~(a, k, s' | s) = log pi(a | s) - log E + log M_k(s' | s, a)
+
+and ``-log E`` cancels in every likelihood ratio and KL; we drop it (:func:`log_prob`). Keeping ``k`` in the
+batch makes the density that of the member that was actually sampled, not of the mixture.
+
+KL. By the chain rule of the KL divergence,
+
+    KL(pi~_old(.|s) || pi~_new(.|s)) = KL(pi_old(.|s) || pi_new(.|s))
+                                       + E_{a ~ pi_old, k} KL(M_k,old(.|s, a) || M_k,new(.|s, a)),
+
+and the model KL of two diagonal Gaussians is closed form, invariant under the affine map from ``z`` to
+``s'`` (so it is computed in normalised-delta units). TRPO's ``kl_fn`` averages it over the batch's states
+and the batch's ``(a, k)`` (drawn from ``pi~_old``: an unbiased estimate of the expectation).
+
+Parameters (:class:`AugmentedParams`): the policy's :class:`~olbo_jax.policy.PolicyParams`, the ensemble's
+parameters ``[E, ...]`` and the model's ``log_std [obs_dim]``. The TRPO step of :mod:`olbo_jax.trpo` takes
+any pytree, so it optimises this one unchanged: no second TRPO.
+
+Initial model std (``Config.model_std_init``, 0.1). The normalised deltas have unit variance over the data and
+an L1-fitted member's residuals are a fraction of that; 0.1 keeps the imagined transitions close to the
+fitted model's while the density stays well conditioned (the model part of the KL is
+``(dz)^2 / (2 std^2)`` per dimension: a std near 0 would freeze the model inside the trust region).
+"""
+
+from __future__ import annotations
+
+import math
+from typing import NamedTuple
+
+import chex
+import jax
+import jax.numpy as jnp
+
+from olbo_jax import dynamics
+from olbo_jax import policy as pol
+from olbo_jax.rollout import Transition
+
+ACTION_BOUND = 1.0  # the model sees clip(a, -1, 1), as dynamics.imagine
+
+
+class AugmentedParams(NamedTuple):
+    """The parameters of ``pi~`` that TRPO optimises jointly.
+
+    ``policy``: the Gaussian policy's parameters; ``model``: the ensemble's layers ``{"w": [E, in, out],
+    "b": [E, out]}``; ``model_log_std``: ``[obs_dim]``, log-std of the model's noise in normalised-delta units.
+    """
+
+    policy: pol.PolicyParams
+    model: dynamics.Params
+    model_log_std: jax.Array
+
+
+def model_log_std_init(obs_dim: int, std: float = 0.1) -> jax.Array:
+    """``[obs_dim]`` filled with ``log(std)``."""
+    return jnp.full((obs_dim,), math.log(std), jnp.float32)
+
+
+def _flatten(x: jax.Array, lead: int) -> jax.Array:
+    return x.reshape((-1,) + x.shape[lead:])
+
+
+def model_dist(
+    model: dynamics.Params,
+    normaliser: dynamics.Normaliser,
+    log_std: jax.Array,
+    obs: jax.Array,
+    action: jax.Array,
+    member: jax.Array,
+) -> tuple[jax.Array, jax.Array]:
+    """The sampled member's Gaussian over ``z = normalise_delta(s' - s)``: ``(mean [..., obs], log_std [..., obs])``.
+
+    Args:
+      obs ``[..., obs_dim]``, action ``[..., act_dim]`` (the policy's sample; the model sees it clipped),
+      member ``[...]`` int, the ensemble member of each transition.
+    """
+    lead = member.shape
+    o, a, k = _flatten(obs, len(lead)), _flatten(action, len(lead)), member.reshape(-1)
+    z = dynamics.ensemble_apply(model, dynamics.normalise_inputs(normaliser, o, jnp.clip(a, -ACTION_BOUND, ACTION_BOUND)))
+    mean = z[k, jnp.arange(k.shape[0])].reshape(obs.shape)
+    return mean, jnp.broadcast_to(log_std, mean.shape)
+
+
+def model_log_prob(
+    model: dynamics.Params,
+    normaliser: dynamics.Normaliser,
+    log_std: jax.Array,
+    obs: jax.Array,
+    action: jax.Array,
+    next_obs: jax.Array,
+    member: jax.Array,
+) -> jax.Array:
+    """``log M_k(s' | s, a)`` ``[...]``, the density of ``s'`` itself (:func:`olbo_jax.dynamics.log_prob`).
+
+    Shapes as :func:`model_dist`, ``next_obs [..., obs_dim]``.
+    """
+    lead = member.shape
+    o, a, s1 = (_flatten(x, len(lead)) for x in (obs, action, next_obs))
+    k = member.reshape(-1)
+    every = dynamics.log_prob(model, normaliser, o, jnp.clip(a, -ACTION_BOUND, ACTION_BOUND), s1, log_std)  # [E, B]
+    return every[k, jnp.arange(k.shape[0])].reshape(lead)
+
+
+def log_prob(
+    params: AugmentedParams,
+    obs_norm: pol.ObsNormalizer,
+    model_normaliser: dynamics.Normaliser,
+    obs: jax.Array,
+    action: jax.Array,
+    next_obs: jax.Array,
+    member: jax.Array,
+) -> jax.Array:
+    """``log pi~(a, s' | s) = log pi(a | s) + log M_k(s' | s, a)``, ``[...]`` (the constant ``-log E`` dropped).
+
+    ``action`` is the Gaussian sample itself (unclipped), as imagined batches store it.
+    """
+    mean, log_std = pol.policy_dist(params.policy, obs_norm, obs)
+    return pol.log_prob(mean, log_std, action) + model_log_prob(
+        params.model, model_normaliser, params.model_log_std, obs, action, next_obs, member
+    )
+
+
+def kl_parts(
+    params_old: AugmentedParams,
+    params: AugmentedParams,
+    obs_norm: pol.ObsNormalizer,
+    model_normaliser: dynamics.Normaliser,
+    obs: jax.Array,
+    action: jax.Array,
+    member: jax.Array,
+) -> tuple[jax.Array, jax.Array]:
+    """``(mean_s KL(pi_old || pi), mean_{s,a,k} KL(M_k,old(.|s,a) || M_k(.|s,a)))``, two scalars.
+
+    The sum is ``KL(pi~_old || pi~)`` averaged over the batch (module docstring, the chain rule).
+    """
+    m0, s0 = pol.policy_dist(params_old.policy, obs_norm, obs)
+    m1, s1 = pol.policy_dist(params.policy, obs_norm, obs)
+    z0, l0 = model_dist(params_old.model, model_normaliser, params_old.model_log_std, obs, action, member)
+    z1, l1 = model_dist(params.model, model_normaliser, params.model_log_std, obs, action, member)
+    return jnp.mean(pol.kl(m0, s0, m1, s1)), jnp.mean(pol.kl(z0, l0, z1, l1))
+
+
+def policy_neighbourhood_kl(
+    policy: pol.PolicyParams, policy_ref: pol.PolicyParams, obs_norm: pol.ObsNormalizer, obs: jax.Array
+) -> jax.Array:
+    """``d_KL(pi, pi_ref)^2 = mean_s KL(pi(.|s) || pi_ref(.|s))`` on the batch's states, eq. (4.3) squared."""
+    m, s = pol.policy_dist(policy, obs_norm, obs)
+    m_ref, s_ref = pol.policy_dist(policy_ref, obs_norm, obs)
+    return jnp.mean(pol.kl(m, s, m_ref, s_ref))
+
+
+def trpo_objectives(
+    params_old: AugmentedParams,
+    obs_norm: pol.ObsNormalizer,
+    model_normaliser: dynamics.Normaliser,
+    batch: Transition,
+    member: jax.Array,
+    advantages: jax.Array,
+    *,
+    policy_ref: pol.PolicyParams | None = None,
+    delta: jax.Array | float = 0.1,
+):
+    """``(surrogate_fn, kl_fn)`` of ``pi~`` on an imagined batch, for :func:`olbo_jax.trpo.trpo`'s update.
+
+    ``surrogate_fn(p) = mean(exp(log pi~_p - log pi~_old) A)`` (rllab's surrogate, maximised) and
+    ``kl_fn(p) = mean KL(pi~_old || pi~_p)`` (:func:`kl_parts`, summed).
+
+    With ``policy_ref`` (the stage's starting policy ``pi_k``) the neighbourhood of eq. (4.3),
+    ``d_KL(pi, pi_k) <= delta``, is enforced too: ``kl_fn`` is ``+inf`` where it is violated, so the line
+    search rejects those candidates; the indicator has zero derivative, so the Fisher matrix is untouched.
+
+    Args:
+      batch: leaves ``[..., dim]`` (e.g. ``[N, T, ...]`` from :func:`imagine`); ``member [...]``;
+      advantages: ``[...]``, normalised.
+    """
+    chex.assert_equal_shape([batch.reward, member, advantages])
+    params_old = jax.lax.stop_gradient(params_old)
+    args = (obs_norm, model_normaliser, batch.obs, batch.action, batch.next_obs, member)
+    logp_old = log_prob(params_old, *args)
+
+    def surrogate_fn(p):
+        return jnp.mean(jnp.exp(log_prob(p, *args) - logp_old) * advantages)
+
+    def kl_fn(p):
+        policy_kl, model_kl = kl_parts(params_old, p, obs_norm, model_normaliser, batch.obs, batch.action, member)
+        total = policy_kl + model_kl
+        if policy_ref is None:
+            return total
+        inside = policy_neighbourhood_kl(p.policy, policy_ref, obs_norm, batch.obs) <= jnp.square(delta)
+        return total + jnp.where(inside, 0.0, jnp.inf)
+
+    return surrogate_fn, kl_fn
+
+
+def imagine(
+    params: AugmentedParams,
+    obs_norm: pol.ObsNormalizer,
+    model_normaliser: dynamics.Normaliser,
+    reward_fn: dynamics.RewardFn,
+    start_obs: jax.Array,
+    key: jax.Array,
+    *,
+    horizon: int,
+    member_mode: str = "random",
+) -> tuple[Transition, jax.Array]:
+    """Rollouts of ``pi~`` in ``M~``: the next state *is* the model's sample, all steps in one ``lax.scan``.
+
+    Each step draws ``a ~ pi(s)``, a member ``k`` (per step for ``"random"``, per trajectory for
+    ``"fixed"``) and ``s' = s + denormalise(z_k(s, clip(a)) + exp(log_std) eps)``; the reward is
+    ``reward_fn(s, a, s')`` (the env's closed form).
+
+    Args:
+      start_obs: ``[B, obs_dim]``; horizon, member_mode: static.
+    Returns:
+      ``(Transition [B, T, ...], member [B, T] int32)``; ``done`` is 1 at the last step (a time limit).
+    """
+    if member_mode not in dynamics.MEMBER_MODES:
+        raise ValueError(f"member_mode must be one of {dynamics.MEMBER_MODES}, got {member_mode!r}")
+    chex.assert_rank(start_obs, 2)
+    batch = start_obs.shape[0]
+    ensemble_size = jax.tree_util.tree_leaves(params.model)[0].shape[0]
+    key_member, key_scan = jax.random.split(key)
+    fixed = jax.random.randint(key_member, (batch,), 0, ensemble_size)
+
+    def step(obs, xs):
+        k, t = xs
+        k_pi, k_member, k_noise = jax.random.split(k, 3)
+        action = pol.sample(params.policy, obs_norm, obs, k_pi)
+        member = jax.random.randint(k_member, (batch,), 0, ensemble_size) if member_mode == "random" else fixed
+        z, log_std = model_dist(params.model, model_normaliser, params.model_log_std, obs, action, member)
+        z = z + jnp.exp(log_std) * jax.random.normal(k_noise, z.shape, z.dtype)
+        next_obs = obs + dynamics.denormalise_delta(model_normaliser, z)
+        done = jnp.full((batch,), t == horizon - 1, jnp.float32)
+        return next_obs, (Transition(obs, action, reward_fn(obs, action, next_obs), next_obs, done), member)
+
+    _, (traj, members) = jax.lax.scan(step, start_obs, (jax.random.split(key_scan, horizon), jnp.arange(horizon)))
+    swap = lambda x: jnp.swapaxes(x, 0, 1)  # noqa: E731  [T, B] -> [B, T]
+    return jax.tree_util.tree_map(swap, traj), swap(members).astype(jnp.int32)
