@@ -122,7 +122,7 @@ def main(argv=None) -> list[dict]:
         plan.append(("2-3 dynamics", 90, lambda: _quiet(dynamics_throughput.main, small)[0]))
     if 4 in args.sections:
         plan.append(("4 trpo", 60, lambda: _quiet(trpo_throughput.main, small or ["--parallel", "1", "32"])[0]))
-    stage_plan = [("halfcheetah", "l1-mb-trpo", 1)]
+    stage_plan = [("halfcheetah", "l1-mb-trpo", 1), ("halfcheetah", "olbo", 1)]
     if 6 in args.sections:
         stage_plan.append(("halfcheetah", "l1-mb-trpo", 32))
     stage_plan += [("halfcheetah", "mf-trpo", 1), ("swimmer", "l1-mb-trpo", 1)]
