@@ -1,3 +1,42 @@
-"""olbo_jax: Optimistic Lower Bound Optimization (OLBO) and its baselines in JAX on MuJoCo MJX."""
+"""olbo_jax: Optimistic Lower Bound Optimization (OLBO) and its baselines in JAX on MuJoCo MJX.
+
+Modules (one per concept of the paper): ``envs`` (the tasks), ``rollout`` (real MJX episodes with OU
+noise), ``buffer`` (FIFO replay), ``dynamics`` (the ensemble, the losses of section 4.1, ``fit``,
+``imagine``), ``policy`` (Gaussian MLP, linear baseline), ``trpo`` (the natural-gradient step),
+``mf_trpo``, ``stage`` (the stage of section 5), ``sweep`` (vmap and sharding), ``config``, ``train``
+(the host loop), ``theory`` (sections 3-4 exactly on finite MDPs).
+
+The names below (and every module, by ``from olbo_jax import trpo`` etc.) are re-exported lazily, so ``import olbo_jax`` stays cheap (MJX loads on first use).
+"""
+
+from __future__ import annotations
+
+import importlib
 
 __version__ = "0.1.0"
+
+_EXPORTS = {
+    "make_env": ("olbo_jax.envs", "make"),
+    "register_env": ("olbo_jax.envs", "register"),
+    "collect": ("olbo_jax.rollout", "collect"),
+    "Transition": ("olbo_jax.rollout", "Transition"),
+    "ReplayBuffer": ("olbo_jax.buffer", "ReplayBuffer"),
+    "DynamicsConfig": ("olbo_jax.dynamics", "DynamicsConfig"),
+    "fit": ("olbo_jax.dynamics", "fit"),
+    "imagine": ("olbo_jax.dynamics", "imagine"),
+    "TRPOHParams": ("olbo_jax.trpo", "TRPOHParams"),
+    "Config": ("olbo_jax.config", "Config"),
+    "make_config": ("olbo_jax.config", "make_config"),
+    "make_stage": ("olbo_jax.stage", "make_stage"),
+    "TrainState": ("olbo_jax.stage", "TrainState"),
+    "Sweep": ("olbo_jax.sweep", "Sweep"),
+}
+
+__all__ = sorted(_EXPORTS)
+
+
+def __getattr__(name: str):
+    if name in _EXPORTS:
+        module, attr = _EXPORTS[name]
+        return getattr(importlib.import_module(module), attr)
+    raise AttributeError(f"module 'olbo_jax' has no attribute {name!r}")

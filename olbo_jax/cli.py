@@ -76,11 +76,12 @@ def _add_config_options(parser: argparse.ArgumentParser) -> None:
         if f.name in _EXPLICIT:
             continue
         default = getattr(paper, f.name)
-        shown = default
+        shown = " ".join(map(str, default)) if isinstance(default, tuple) else default
         if f.name == "episodes_per_stage":
             shown = f"{default} (halfcheetah), {paper_eps} (swimmer)"
         if f.name in smoke:
-            shown = f"{shown}; smoke: {smoke[f.name]}"
+            value = smoke[f.name]
+            shown = f"{shown}; smoke: {' '.join(map(str, value)) if isinstance(value, tuple) else value}"
         kwargs: dict = {"default": None, "dest": f.name, "help": f"default: {shown}"}
         if f.name in cfg.SWEEPABLE:
             kwargs.update(type=_number, nargs="+", metavar="X")
@@ -107,7 +108,8 @@ def _build_parser() -> argparse.ArgumentParser:
         "train",
         help="train a sweep (seeds x hyperparameters) of one algorithm on one env",
         description="Train; writes config.json, metrics.jsonl and checkpoints/ in --out. Exit status: 0 done, "
-        "2 bad input (nothing written), 3 non-finite values (the last good checkpoint kept), 130 interrupted.",
+        "2 bad input (nothing written), 3 non-finite values (the last good checkpoint kept), 4 a write error, "
+        "130 stopped by SIGINT/SIGTERM at a stage boundary (checkpoint saved; --resume continues).",
     )
     train.add_argument("--env", default="halfcheetah", help=f"one of {', '.join(envs.names())} (default: halfcheetah)")
     train.add_argument("--algo", default="l1-mb-trpo", help=f"one of {', '.join(cfg.ALGOS)} (default: l1-mb-trpo)")
@@ -119,6 +121,16 @@ def _build_parser() -> argparse.ArgumentParser:
     train.add_argument("--fused", action="store_true",
                        help="run each stage as one program (no per-phase wall times in the metrics)")
     train.add_argument("--no-progress", action="store_true", help="no progress bar or lines on stderr")
+    train.add_argument("--on-nonfinite", choices=("stop", "mask"), default="stop",
+                       help="a NaN or Inf in a run: stop everything (exit 3, default) or mask that run and carry on")
+    dist = train.add_argument_group(
+        "many hosts (jax.distributed; off by default)",
+        "With --num-processes > 1 each process calls jax.distributed.initialize, trains every N-th run of the "
+        "sweep on its local devices and writes DIR/process-I/.",
+    )
+    dist.add_argument("--coordinator", default=None, metavar="HOST:PORT", help="process 0's address")
+    dist.add_argument("--num-processes", type=_positive_int, default=1, metavar="N")
+    dist.add_argument("--process-id", type=_integer, default=0, metavar="I")
     _add_config_options(train)
     plot = sub.add_parser("plot", help="PNG learning curves of run folders: mean +- std over seeds against env steps")
     plot.add_argument("dirs", nargs="+", type=Path, metavar="DIR")
@@ -171,6 +183,15 @@ def _cmd_rollout(args) -> int:
 
 
 def _cmd_train(args) -> int:
+    if args.num_processes > 1:
+        if args.coordinator is None:
+            raise UsageError("olbo train: --num-processes > 1 needs --coordinator HOST:PORT")
+        if not 0 <= args.process_id < args.num_processes:
+            raise UsageError(f"olbo train: --process-id must be in [0, {args.num_processes}), got {args.process_id}")
+        import jax
+
+        # before anything touches a JAX backend (importing MJX does)
+        jax.distributed.initialize(args.coordinator, num_processes=args.num_processes, process_id=args.process_id)
     from olbo_jax import config as cfg
     from olbo_jax import train
 
@@ -178,7 +199,9 @@ def _cmd_train(args) -> int:
     overrides["seeds"] = args.seeds
     overrides["stages"] = args.stages
     config = cfg.make_config(args.env, args.algo, args.preset, **overrides)
-    return train.train(config, args.out, resume=args.resume, progress=not args.no_progress, fused=args.fused)
+
+    return train.train(config, args.out, resume=args.resume, progress=not args.no_progress, fused=args.fused,
+                       on_nonfinite=args.on_nonfinite)
 
 
 def _cmd_plot(args) -> int:

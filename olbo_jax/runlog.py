@@ -94,10 +94,19 @@ class MetricsWriter:
         self._file = open(path, "ab")
 
     def write(self, rows: Iterable[dict[str, Any]]) -> None:
+        """Appends the rows; on a write error (a full disk) cuts the file back to its last whole line."""
         payload = b"".join((json.dumps(_clean(r), sort_keys=True) + "\n").encode() for r in rows)
-        self._file.write(payload)
-        self._file.flush()
-        os.fsync(self._file.fileno())
+        end = self._file.tell()
+        try:
+            self._file.write(payload)
+            self._file.flush()
+            os.fsync(self._file.fileno())
+        except OSError:
+            try:
+                self._file.truncate(end)
+            except OSError:
+                pass  # the reader skips a torn last line anyway
+            raise
 
     def close(self) -> None:
         self._file.close()

@@ -37,6 +37,25 @@ def devices_for(num_runs: int, devices: Sequence[jax.Device] | None = None) -> l
     return devices[:n]
 
 
+def _wait(tree, poll: float = 0.002) -> None:
+    """``block_until_ready`` that returns to Python every ``poll`` seconds, so that a signal handler (a
+    Ctrl-C during a long phase) runs at once instead of when the device finishes."""
+    leaves = [x for x in jax.tree_util.tree_leaves(tree) if isinstance(x, jax.Array)]
+    while not all(x.is_ready() for x in leaves):
+        time.sleep(poll)
+
+
+def process_runs(runs: list[dict], process_index: int, process_count: int) -> list[dict]:
+    """The runs process ``process_index`` of ``process_count`` trains: every ``process_count``-th one.
+
+    Runs never interact, so with ``jax.distributed`` each host trains its own share on its local devices,
+    and writes its own metrics and checkpoints; nothing crosses hosts during training.
+    """
+    if not 0 <= process_index < process_count:
+        raise ValueError(f"process index {process_index} out of range for {process_count} processes")
+    return runs[process_index::process_count]
+
+
 class Sweep:
     """The compiled, vmapped, sharded stage of one config.
 
@@ -46,12 +65,23 @@ class Sweep:
       devices: the devices in use.
     """
 
-    def __init__(self, config: Config, *, devices: Sequence[jax.Device] | None = None, env=None):
+    def __init__(
+        self,
+        config: Config,
+        *,
+        devices: Sequence[jax.Device] | None = None,
+        env=None,
+        process_index: int = 0,
+        process_count: int = 1,
+    ):
         self.config = config
         self.env = make_env(config) if env is None else env
         self.stage: Stage = make_stage(config, self.env)
-        self.runs = sweep_runs(config)
-        self.devices = devices_for(len(self.runs), devices)
+        self.runs = process_runs(sweep_runs(config), process_index, process_count)
+        if not self.runs:
+            raise ValueError(f"process {process_index} of {process_count} has no run: a sweep of "
+                             f"{config.sweep_size} run(s) needs at most that many processes")
+        self.devices = devices_for(len(self.runs), jax.local_devices() if devices is None else devices)
         self.mesh = Mesh(np.asarray(self.devices), ("runs",))
         self.sharding = NamedSharding(self.mesh, PartitionSpec("runs"))
         self.hparams: HParams = jax.device_put(stack_hparams(self.runs), self.sharding)
@@ -96,12 +126,12 @@ class Sweep:
         t_stage = time.perf_counter()
         if fused:
             state, metrics = self._step(state, self.hparams)
-            jax.block_until_ready(state)
+            _wait(state)
         else:
             for name, phase in zip(self.stage.phase_names, self._phases):
                 t0 = time.perf_counter()
                 state, m = phase(state, self.hparams)
-                jax.block_until_ready(state)
+                _wait(state)
                 times[f"time_{name}"] = time.perf_counter() - t0
                 metrics.update(m)
         times["time_stage"] = time.perf_counter() - t_stage

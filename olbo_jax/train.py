@@ -14,8 +14,11 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import os
 import platform
+import signal
 import sys
+import threading
 import time
 from pathlib import Path
 from typing import Any
@@ -70,28 +73,32 @@ def prepare_run_dir(config: Config, out: Path, *, resume: bool) -> None:
         raise RunDirError(f"--out {out} already holds a run; pass --resume to continue it, or choose another folder")
 
 
+EXIT_OK, EXIT_USAGE, EXIT_NONFINITE, EXIT_WRITE, EXIT_INTERRUPTED = 0, 2, 3, 4, 130
+
+
 def _rows(sweep, metrics: dict[str, np.ndarray], times: dict[str, float], stage: int) -> list[dict[str, Any]]:
     rows = []
     for r, run in enumerate(sweep.runs):
         row: dict[str, Any] = {"stage": stage, **run}
         for k, v in metrics.items():
-            value = np.asarray(v)[r]
-            row[k] = value.item()
+            row[k] = np.asarray(v)[r].item()
         row["env_steps"] = int(row["env_steps"])
         row.update(times)
         rows.append(row)
     return rows
 
 
-def _non_finite(sweep, metrics: dict[str, np.ndarray]) -> list[str]:
-    problems = []
-    for r, run in enumerate(sweep.runs):
-        for k, v in metrics.items():
-            x = np.asarray(v)[r]
-            bad = (not bool(x)) if k.startswith("finite_") else (np.issubdtype(x.dtype, np.floating) and not np.isfinite(x))
-            if bad:
-                problems.append(f"seed {run['seed']} (run {run['run']}): {k.removeprefix('finite_')}")
-    return problems
+def non_finite(row: dict[str, Any]) -> list[str]:
+    """The quantities of one metrics row that are not finite (a ``finite_*`` flag that is false names
+    the parameters it covers)."""
+    bad = []
+    for k, v in row.items():
+        if k.startswith("finite_"):
+            if not v:
+                bad.append(k.removeprefix("finite_") + " parameters")
+        elif isinstance(v, float) and not np.isfinite(v):
+            bad.append(k)
+    return bad
 
 
 class _Progress:
@@ -127,30 +134,94 @@ class _Progress:
             self._bar.stop()
 
 
-def train(config: Config, out: Path, *, resume: bool = False, progress: bool = True, fused: bool = False) -> int:
-    """Runs (or continues) the sweep of ``config`` in ``out``; returns the exit status (0 when done).
+class _StopSignals:
+    """SIGINT / SIGTERM: the first asks the loop to stop at the next stage boundary (after saving), the
+    second exits at once (status 130). Whole metrics lines and orbax's atomic saves make that safe."""
 
+    def __init__(self):
+        self.requested: str | None = None
+        self._previous = {}
+
+    def _handle(self, signum, frame):
+        if self.requested is not None:
+            print("olbo: second signal, exiting now", file=sys.stderr, flush=True)
+            os._exit(EXIT_INTERRUPTED)
+        self.requested = signal.Signals(signum).name
+        print(f"olbo: {self.requested}: stopping after this stage (send it again to exit now)", file=sys.stderr, flush=True)
+
+    def __enter__(self):
+        if threading.current_thread() is threading.main_thread():
+            for sig in (signal.SIGINT, signal.SIGTERM):
+                self._previous[sig] = signal.signal(sig, self._handle)
+        return self
+
+    def __exit__(self, *exc):
+        for sig, handler in self._previous.items():
+            signal.signal(sig, handler)
+
+
+def _failed_runs(rows: list[dict[str, Any]]) -> set[int]:
+    return {r["run"] for r in rows if r.get("failed")}
+
+
+def train(
+    config: Config,
+    out: Path,
+    *,
+    resume: bool = False,
+    progress: bool = True,
+    fused: bool = False,
+    on_nonfinite: str = "stop",
+) -> int:
+    """Runs (or continues) the sweep of ``config`` in ``out``; returns the exit status.
+
+    0: done. 3: a non-finite loss, metric or parameter (``on_nonfinite="stop"``; the message names the
+    seed, stage and quantity; the checkpoint of the last good stage is kept and nothing of the bad stage
+    is written). With ``on_nonfinite="mask"`` a failed run is marked ``"failed": true`` from that stage
+    on and the others carry on. 4: a write error (full disk...), reported in one line; the files keep
+    their last whole state. 130: stopped by SIGINT / SIGTERM at a stage boundary, after a checkpoint.
     Raises :class:`RunDirError` before compiling anything when ``out`` cannot hold the run.
     """
     from olbo_jax.checkpoint import Checkpointer
     from olbo_jax.sweep import Sweep
 
+    if on_nonfinite not in ("stop", "mask"):
+        raise ValueError(f"on_nonfinite must be 'stop' or 'mask', got {on_nonfinite!r}")
     out = Path(out)
+    process_index, process_count = jax.process_index(), jax.process_count()
+    if process_count > 1:  # jax.distributed: each process trains and writes its own share of the runs
+        if config.sweep_size < process_count:
+            raise RunDirError(f"{process_count} processes but only {config.sweep_size} run(s) to share")
+        out = out / f"process-{process_index}"
     prepare_run_dir(config, out, resume=resume)
-    out.mkdir(parents=True, exist_ok=True)
-    sweep = Sweep(config)
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+        sweep = Sweep(config, process_index=process_index, process_count=process_count)
+        if not resume:
+            runlog.write_json_atomic(
+                out / runlog.CONFIG_FILE,
+                {"config": config.to_json(), "versions": versions(), "devices": [str(d) for d in sweep.devices],
+                 "runs": sweep.runs, "sweepable": list(SWEEPABLE),
+                 "process": {"index": process_index, "count": process_count}},
+            )
+    except OSError as err:
+        raise RunDirError(f"--out {out}: cannot write ({err.strerror or err})") from None
     print(
         f"olbo: {config.algo} on {config.env}, {sweep.num_runs} run(s) on {len(sweep.devices)} "
         f"{sweep.devices[0].platform} device(s)",
         file=sys.stderr, flush=True,
     )
-    if not resume:
-        runlog.write_json_atomic(
-            out / runlog.CONFIG_FILE,
-            {"config": config.to_json(), "versions": versions(), "devices": [str(d) for d in sweep.devices],
-             "runs": sweep.runs, "sweepable": list(SWEEPABLE)},
-        )
-    ckpt = Checkpointer(out / runlog.CHECKPOINT_DIR, keep=config.keep_checkpoints)
+    with _StopSignals() as stop:
+        try:
+            return _loop(config, out, sweep, Checkpointer(out / runlog.CHECKPOINT_DIR, keep=config.keep_checkpoints),
+                         resume=resume, progress=progress, fused=fused, on_nonfinite=on_nonfinite, stop=stop)
+        except OSError as err:
+            print(f"olbo: write error in {out}: {err.strerror or err}; the files keep their last whole state",
+                  file=sys.stderr)
+            return EXIT_WRITE
+
+
+def _loop(config, out, sweep, ckpt, *, resume, progress, fused, on_nonfinite, stop) -> int:
     state, done = None, 0
     if resume:
         restored = ckpt.restore_latest(sweep.abstract_state())
@@ -159,24 +230,41 @@ def train(config: Config, out: Path, *, resume: bool = False, progress: bool = T
             print(f"olbo: resuming after stage {done}", file=sys.stderr, flush=True)
     if state is None:
         state = sweep.init()
-    runlog.truncate_metrics(out / runlog.METRICS_FILE, keep_stages_below=done)
-    writer = runlog.MetricsWriter(out / runlog.METRICS_FILE)
+    metrics_path = out / runlog.METRICS_FILE
+    runlog.truncate_metrics(metrics_path, keep_stages_below=done)
+    failed = _failed_runs(runlog.read_metrics(metrics_path))
+    writer = runlog.MetricsWriter(metrics_path)
     bar = _Progress(config.stages, done, progress)
+    saved = done
     try:
         for stage in range(done, config.stages):
             state, metrics, times = sweep.run_stage(state, fused=fused)
             rows = _rows(sweep, metrics, times, stage)
-            bad = _non_finite(sweep, metrics)
-            if bad:
-                print(f"olbo: non-finite values at stage {stage}: {', '.join(bad[:5])}; "
-                      f"the last good checkpoint is kept", file=sys.stderr)
-                return 3
+            for row in rows:
+                bad = non_finite(row)
+                if bad and row["run"] not in failed and on_nonfinite == "stop":
+                    print(f"olbo: non-finite {', '.join(bad)} in seed {row['seed']} (run {row['run']}) at stage "
+                          f"{stage}; stopped, the checkpoint after stage {saved} is kept", file=sys.stderr)
+                    return EXIT_NONFINITE
+                if bad and row["run"] not in failed:
+                    print(f"olbo: non-finite {', '.join(bad)} in seed {row['seed']} (run {row['run']}) at stage "
+                          f"{stage}; masking that run, the others carry on", file=sys.stderr)
+                    failed.add(row["run"])
+                if row["run"] in failed:
+                    row["failed"] = True
             writer.write(rows)
-            if (stage + 1) % config.checkpoint_every == 0 or stage + 1 == config.stages:
+            last = stage + 1 == config.stages
+            if (stage + 1) % config.checkpoint_every == 0 or last or stop.requested:
                 ckpt.save(stage + 1, state)
-            bar.update(stage + 1, rows[0]["env_steps"], float(np.mean([r["eval_return"] for r in rows])))
+                saved = stage + 1
+            good = [r["eval_return"] for r in rows if not r.get("failed")]
+            bar.update(stage + 1, rows[0]["env_steps"], float(np.mean(good)) if good else float("nan"))
+            if stop.requested and not last:
+                print(f"olbo: stopped after stage {stage + 1} ({stop.requested}); --resume continues",
+                      file=sys.stderr, flush=True)
+                return EXIT_INTERRUPTED
     finally:
         bar.close()
         writer.close()
         ckpt.close()
-    return 0
+    return EXIT_OK

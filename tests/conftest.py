@@ -12,7 +12,8 @@ import tempfile
 import jax
 import pytest
 
-_CACHE_DIR = os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", tempfile.mkdtemp(prefix="olbo-jax-cache-"))
+# one folder for every xdist worker and subprocess (entries are keyed by the program's hash: never stale)
+_CACHE_DIR = os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", os.path.join(tempfile.gettempdir(), "olbo-jax-test-cache"))
 jax.config.update("jax_compilation_cache_dir", _CACHE_DIR)
 
 from olbo_jax import envs

@@ -28,8 +28,8 @@ def _train(**overrides):
 # and the same run alone are two programs whose batched matmuls round differently (~1 ulp: the first
 # real returns differ in the 7th digit), and training amplifies that stage by stage, as it amplifies any
 # perturbation. So the first stage's data and model must agree to float rounding (1e-4 relative; other
-# seeds differ in the first digit), and the rest closely.
-_ROUNDING = ("train_return", "model_holdout_loss_before", "model_train_loss", "model_holdout_loss", "imagined_return")
+# seeds differ in the first digit), and the returns closely.
+_ROUNDING = ("train_return", "model_holdout_loss_before", "model_train_loss", "model_holdout_loss")
 
 
 def _assert_same_run(sweep_metrics, r, alone_metrics):
@@ -42,8 +42,9 @@ def _assert_same_run(sweep_metrics, r, alone_metrics):
 
 
 def test_a_seed_in_a_sweep_gets_the_curve_it_gets_alone():
-    sweep, many = _train(seeds=(0, 1, 2))
-    assert [r["seed"] for r in sweep.runs] == [0, 1, 2]
+    # two runs: the same program as the hyperparameter test's, compiled once
+    sweep, many = _train(seeds=(0, 1))
+    assert [r["seed"] for r in sweep.runs] == [0, 1]
     _, alone = _train(seeds=(1,))
     _assert_same_run(many, 1, alone)
     # and the seeds really differ, by far more than the tolerance

@@ -1,0 +1,59 @@
+"""Many hosts through jax.distributed: two processes on loopback, each training its share of the sweep."""
+
+from __future__ import annotations
+
+import json
+import os
+import socket
+import subprocess
+import sys
+
+import pytest
+
+from helpers import SMOKE, metrics, olbo, without_times
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def test_two_processes_each_write_their_own_seeds(tmp_path):
+    out = tmp_path / "multi"
+    port = _free_port()
+    common = ["train", *SMOKE, "--algo", "l1-mb-trpo", "--seeds", "0", "1", "--out", str(out),
+              "--num-processes", "2", "--coordinator", f"127.0.0.1:{port}"]
+    procs = [
+        subprocess.Popen([sys.executable, "-m", "olbo_jax", *common, "--process-id", str(i)],
+                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=dict(os.environ))
+        for i in range(2)
+    ]
+    results = [p.communicate(timeout=600) for p in procs]
+    for p, (_, err) in zip(procs, results):
+        assert p.returncode == 0, err
+    for i in range(2):
+        meta = json.loads((out / f"process-{i}" / "config.json").read_text())
+        assert meta["process"] == {"index": i, "count": 2}
+        assert [r["seed"] for r in meta["runs"]] == [i]
+        assert {r["seed"] for r in metrics(out / f"process-{i}")} == {i}
+    single = tmp_path / "single"
+    assert olbo("train", *SMOKE, "--algo", "l1-mb-trpo", "--seeds", "1", "--out", str(single)).returncode == 0
+    mine = without_times(metrics(out / "process-1"))
+    alone = without_times(metrics(single))
+    for a, b in zip(mine, alone):
+        a, b = dict(a), dict(b)
+        assert a.pop("run") == 1 and b.pop("run") == 0  # the run's index in the whole sweep
+        for key, value in b.items():
+            if isinstance(value, float):
+                assert a[key] == pytest.approx(value, rel=1e-4, abs=1e-6), key
+            else:
+                assert a[key] == value, key
+
+
+def test_distributed_options_are_validated(tmp_path):
+    proc = olbo("train", *SMOKE, "--out", str(tmp_path / "r"), "--num-processes", "2")
+    assert proc.returncode == 2 and "needs --coordinator" in proc.stderr
+    proc = olbo("train", *SMOKE, "--out", str(tmp_path / "r"), "--num-processes", "2", "--coordinator",
+                "127.0.0.1:1", "--process-id", "2")
+    assert proc.returncode == 2 and "--process-id must be in [0, 2)" in proc.stderr
