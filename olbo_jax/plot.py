@@ -13,25 +13,29 @@ from olbo_jax import runlog
 from olbo_jax.runlog import RunDirError
 
 
-def curves(run_dir: Path, metric: str = "eval_return") -> dict[str, tuple[np.ndarray, np.ndarray, np.ndarray, int]]:
-    """``label -> (env_steps [K], mean [K], std [K], num_seeds)`` of one run folder.
+def curves(
+    run_dirs: Sequence[Path], metric: str = "eval_return"
+) -> dict[str, tuple[np.ndarray, np.ndarray, np.ndarray, int]]:
+    """``label -> (env_steps [K], mean [K], std [K], num_seeds)`` of run folders.
 
-    Runs that share every hyperparameter (they differ only in the seed) form one curve; a stage enters a
-    curve only when every seed of it has reached that stage.
+    Runs that share algorithm, env and every swept hyperparameter (they differ only in the seed) form one
+    curve, across folders too (the ``process-I`` folders of a multi-host run); a stage enters a curve only
+    when every seed of it has reached that stage. Failed (masked) runs are left out.
     """
-    config_path = run_dir / runlog.CONFIG_FILE
-    if not config_path.exists():
-        raise RunDirError(f"{run_dir} holds no run (no {runlog.CONFIG_FILE})")
-    meta = json.loads(config_path.read_text())
-    config, sweepable = meta["config"], meta.get("sweepable", [])
-    swept = [n for n in sweepable if len(config.get(n, [])) > 1]
     groups: dict[str, dict[int, dict[int, tuple[int, float]]]] = defaultdict(lambda: defaultdict(dict))
-    for row in runlog.read_metrics(run_dir / runlog.METRICS_FILE):
-        if row.get(metric) is None:
-            continue
-        hp = ", ".join(f"{n}={row[n]:g}" for n in swept)
-        label = f"{config['algo']} ({config['env']})" + (f" {hp}" if hp else "")
-        groups[label][row["stage"]][row["seed"]] = (row["env_steps"], row[metric])
+    for run_dir in map(Path, run_dirs):
+        config_path = run_dir / runlog.CONFIG_FILE
+        if not config_path.exists():
+            raise RunDirError(f"{run_dir} holds no run (no {runlog.CONFIG_FILE})")
+        meta = json.loads(config_path.read_text())
+        config, sweepable = meta["config"], meta.get("sweepable", [])
+        swept = [n for n in sweepable if len(config.get(n, [])) > 1]
+        for row in runlog.read_metrics(run_dir / runlog.METRICS_FILE):
+            if row.get(metric) is None or row.get("failed"):
+                continue
+            hp = ", ".join(f"{n}={row[n]:g}" for n in swept)
+            label = f"{config['algo']} ({config['env']})" + (f" {hp}" if hp else "")
+            groups[label][row["stage"]][row["seed"]] = (row["env_steps"], row[metric])
     out = {}
     for label, stages in groups.items():
         seeds = set().union(*(s.keys() for s in stages.values()))
@@ -53,13 +57,12 @@ def plot_runs(dirs: Sequence[Path], *, output: Path | None = None, metric: str =
     output = Path(output) if output is not None else dirs[0] / "learning_curve.png"
     fig, ax = plt.subplots(figsize=(7, 4.5))
     drawn = 0
-    for d in dirs:
-        for label, (x, mean, std, n) in curves(d, metric).items():
-            if len(x) == 0:
-                continue
-            (line,) = ax.plot(x, mean, label=f"{label}, {n} seed{'s' if n > 1 else ''}")
-            ax.fill_between(x, mean - std, mean + std, color=line.get_color(), alpha=0.2)
-            drawn += 1
+    for label, (x, mean, std, n) in curves(dirs, metric).items():
+        if len(x) == 0:
+            continue
+        (line,) = ax.plot(x, mean, label=f"{label}, {n} seed{'s' if n > 1 else ''}")
+        ax.fill_between(x, mean - std, mean + std, color=line.get_color(), alpha=0.2)
+        drawn += 1
     if drawn == 0:
         plt.close(fig)
         raise RunDirError(f"no {metric} values in {', '.join(map(str, dirs))}")

@@ -172,6 +172,7 @@ def train(
     progress: bool = True,
     fused: bool = False,
     on_nonfinite: str = "stop",
+    deadline: float | None = None,
 ) -> int:
     """Runs (or continues) the sweep of ``config`` in ``out``; returns the exit status.
 
@@ -214,14 +215,15 @@ def train(
     with _StopSignals() as stop:
         try:
             return _loop(config, out, sweep, Checkpointer(out / runlog.CHECKPOINT_DIR, keep=config.keep_checkpoints),
-                         resume=resume, progress=progress, fused=fused, on_nonfinite=on_nonfinite, stop=stop)
+                         resume=resume, progress=progress, fused=fused, on_nonfinite=on_nonfinite, stop=stop,
+                         deadline=deadline)
         except OSError as err:
             print(f"olbo: write error in {out}: {err.strerror or err}; the files keep their last whole state",
                   file=sys.stderr)
             return EXIT_WRITE
 
 
-def _loop(config, out, sweep, ckpt, *, resume, progress, fused, on_nonfinite, stop) -> int:
+def _loop(config, out, sweep, ckpt, *, resume, progress, fused, on_nonfinite, stop, deadline) -> int:
     state, done = None, 0
     if resume:
         restored = ckpt.restore_latest(sweep.abstract_state())
@@ -239,6 +241,8 @@ def _loop(config, out, sweep, ckpt, *, resume, progress, fused, on_nonfinite, st
     try:
         for stage in range(done, config.stages):
             state, metrics, times = sweep.run_stage(state, fused=fused)
+            if deadline is not None and time.monotonic() > deadline and stop.requested is None:
+                stop.requested = "deadline"
             rows = _rows(sweep, metrics, times, stage)
             for row in rows:
                 bad = non_finite(row)

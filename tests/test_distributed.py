@@ -57,3 +57,21 @@ def test_distributed_options_are_validated(tmp_path):
     proc = olbo("train", *SMOKE, "--out", str(tmp_path / "r"), "--num-processes", "2", "--coordinator",
                 "127.0.0.1:1", "--process-id", "2")
     assert proc.returncode == 2 and "--process-id must be in [0, 2)" in proc.stderr
+
+
+def test_plot_merges_the_process_folders(tmp_path):
+    """Two process folders of one sweep make one curve over both seeds."""
+    from olbo_jax import plot, runlog
+
+    for i in range(2):
+        d = tmp_path / f"process-{i}"
+        d.mkdir()
+        runlog.write_json_atomic(d / "config.json", {"config": {"algo": "l1-mb-trpo", "env": "swimmer", "max_kl": [0.01]},
+                                                     "sweepable": ["max_kl"]})
+        w = runlog.MetricsWriter(d / "metrics.jsonl")
+        w.write([{"run": i, "seed": i, "stage": s, "env_steps": 100 * (s + 1), "eval_return": float(i + s), "max_kl": 0.01}
+                 for s in range(3)])
+        w.close()
+    (label, (x, mean, std, n)), = plot.curves([tmp_path / "process-0", tmp_path / "process-1"]).items()
+    assert n == 2 and list(x) == [100, 200, 300]
+    assert list(mean) == [0.5, 1.5, 2.5] and list(std) == [0.5, 0.5, 0.5]

@@ -1,0 +1,100 @@
+"""Figures 1 and 2 of the paper, and the 1000-step HalfCheetah comparison, as resumable jobs.
+
+    python -m experiments.figures figure1 --root experiments/runs --budget 540
+    python -m experiments.figures figure1 --root experiments/runs --budget 540   # continues
+    python -m experiments.figures report --root experiments/runs                 # plots, CSV, table
+
+Each job is one ``olbo train`` sweep (the seeds of one method vmapped in one program) in its own folder
+under ``--root``. A call works through the jobs in order, resuming each from its checkpoint, and stops at
+a stage boundary once ``--budget`` seconds have passed, so a figure is built over runs of at most 10
+minutes on the GPU machine. ``report`` writes ``experiments/results/*.png``, the curves as CSV and
+``experiments/RESULTS.md``'s table rows.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+MODEL_BASED = ("olbo", "l1-mb-trpo", "l2-mb-trpo", "mse-mb-trpo")
+# (job name, env, algo, seeds, stages, overrides). Stages reach the paper's x-axis: HalfCheetah 150
+# episodes x 200 steps = 3e4 per stage, to ~7e5 (24 stages); Swimmer 60 x 200 = 1.2e4, to ~1.6e5 (14).
+FIGURES = {
+    "figure1": [(f"fig1-{env}-{algo}", env, algo, 5, stages, {})
+                for env, stages in (("halfcheetah", 24), ("swimmer", 14)) for algo in (*MODEL_BASED, "mf-trpo")],
+    "figure2": [("fig2-noisy-l1", "noisy-halfcheetah", "l1-mb-trpo", 4, 47, {}),
+                ("fig2-noisy-l1-dg", "noisy-halfcheetah", "l1-mb-trpo", 4, 47, {"dg_coef": (1e-3,)})],
+    "horizon1000": [(f"h1000-{algo}", "halfcheetah", algo, 4, 7, {"episode_length": 1000, "episodes_per_stage": 30,
+                                                                 "imagine_horizon": 200})
+                    for algo in ("l1-mb-trpo", "olbo")],
+}
+
+
+def run(figure: str, root: Path, budget: float) -> int:
+    from olbo_jax import config as cfg
+    from olbo_jax import runlog, train
+
+    deadline = time.monotonic() + budget
+    for name, env, algo, seeds, stages, overrides in FIGURES[figure]:
+        out = root / name
+        done = len(runlog.read_metrics(out / runlog.METRICS_FILE)) // seeds if out.exists() else 0
+        if done >= stages:
+            continue
+        if time.monotonic() > deadline:
+            print(f"experiments: budget spent before {name}", file=sys.stderr)
+            return 130
+        config = cfg.make_config(env, algo, "paper", seeds=tuple(range(seeds)), stages=stages, **overrides)
+        status = train.train(config, out, resume=runlog.holds_run(out), progress=True, deadline=deadline)
+        if status != 0:
+            return status
+    return 0
+
+
+def report(root: Path, results: Path) -> None:
+    from olbo_jax import plot, runlog
+
+    results.mkdir(parents=True, exist_ok=True)
+    table = ["| job | env | algo | seeds | env steps | final return | best return | wall s |", "|---|---|---|---|---|---|---|---|"]
+    for figure, jobs in FIGURES.items():
+        dirs = [root / j[0] for j in jobs if (root / j[0] / "metrics.jsonl").exists()]
+        if not dirs:
+            continue
+        plot.plot_runs(dirs, output=results / f"{figure}.png")
+        with open(results / f"{figure}.csv", "w", newline="") as f:
+            w = csv.writer(f)
+            w.writerow(["job", "env_steps", "mean_eval_return", "std_eval_return", "seeds"])
+            for d in dirs:
+                for label, (x, mean, std, n) in plot.curves([d]).items():
+                    for xi, mi, si in zip(x, mean, std):
+                        w.writerow([d.name, int(xi), f"{mi:.4f}", f"{si:.4f}", n])
+                    rows = runlog.read_metrics(d / runlog.METRICS_FILE)
+                    wall = sum(r["time_stage"] for r in rows if r["run"] == 0)
+                    final = [r["eval_return"] for r in rows if r["stage"] == max(q["stage"] for q in rows)]
+                    table.append(f"| {d.name} | {json.loads((d / 'config.json').read_text())['config']['env']} | {label} | {n} | "
+                                 f"{int(x[-1]) if len(x) else 0} | {np.mean(final):.1f} +- {np.std(final):.1f} | "
+                                 f"{np.max(mean) if len(mean) else float('nan'):.1f} | {wall:.0f} |")
+    (results / "table.md").write_text("\n".join(table) + "\n")
+    print("\n".join(table))
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("what", choices=[*FIGURES, "report"])
+    p.add_argument("--root", type=Path, default=Path("experiments/runs"))
+    p.add_argument("--results", type=Path, default=Path("experiments/results"))
+    p.add_argument("--budget", type=float, default=540.0, help="seconds; stops at a stage boundary after it")
+    args = p.parse_args(argv)
+    if args.what == "report":
+        report(args.root, args.results)
+        return 0
+    return run(args.what, args.root, args.budget)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
