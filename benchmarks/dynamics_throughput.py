@@ -19,24 +19,17 @@ Both sides run in the same process after a warm-up call that compiles; each time
 from __future__ import annotations
 
 import argparse
-import statistics
-import time
 
 import jax
+
+from benchmarks.timing import median_time
 import jax.numpy as jnp
 
 from olbo_jax import buffer, dynamics
 from olbo_jax.rollout import Transition
 
 
-def _time(fn, *args, repeats: int) -> float:
-    jax.block_until_ready(fn(*args))  # compile
-    times = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        jax.block_until_ready(fn(*args))
-        times.append(time.perf_counter() - t0)
-    return statistics.median(times)
+_time = median_time
 
 
 def _policy(k_mat, obs, key):

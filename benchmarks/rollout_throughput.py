@@ -12,24 +12,17 @@ observation (with the post-step COM velocity), the reward and the stored transit
 from __future__ import annotations
 
 import argparse
-import statistics
-import time
 
 import jax
+
+from benchmarks.timing import median_time
 import jax.numpy as jnp
 
 from olbo_jax import envs, rollout
 from olbo_jax.envs.base import mjx
 
 
-def _time(fn, *args, repeats: int) -> float:
-    jax.block_until_ready(fn(*args))  # compile
-    times = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        jax.block_until_ready(fn(*args))
-        times.append(time.perf_counter() - t0)
-    return statistics.median(times)
+_time = median_time
 
 
 def _raw_loop(env, batch: int, steps: int):

@@ -40,20 +40,25 @@ def check_writable(out: Path) -> None:
         raise RunDirError(f"--out {out}: {probe_parent} is not writable")
 
 
-def write_json_atomic(path: Path, data: Any) -> None:
-    """Writes ``data`` as JSON to ``path`` via a temporary file in the same folder and a rename."""
+def write_atomic(path: Path, payload: bytes) -> None:
+    """Writes ``payload`` to ``path`` via a temporary file in the same folder, fsync and a rename: a
+    reader sees the old file or the new one, never a part."""
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent)
     try:
-        with os.fdopen(fd, "w") as f:
-            json.dump(data, f, indent=2, sort_keys=True)
-            f.write("\n")
+        with os.fdopen(fd, "wb") as f:
+            f.write(payload)
             f.flush()
             os.fsync(f.fileno())
         os.replace(tmp, path)
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
         raise
+
+
+def write_json_atomic(path: Path, data: Any) -> None:
+    """Writes ``data`` as JSON to ``path`` atomically (:func:`write_atomic`)."""
+    write_atomic(path, (json.dumps(data, indent=2, sort_keys=True) + "\n").encode())
 
 
 def _clean(value: Any) -> Any:
@@ -119,13 +124,4 @@ def truncate_metrics(path: Path, keep_stages_below: int) -> None:
     the stages it repeats are dropped so that each (run, stage) appears once.
     """
     rows = [r for r in read_metrics(path) if r.get("stage", -1) < keep_stages_below]
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(b"".join((json.dumps(r, sort_keys=True) + "\n").encode() for r in rows))
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    write_atomic(path, b"".join((json.dumps(r, sort_keys=True) + "\n").encode() for r in rows))
