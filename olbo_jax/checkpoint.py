@@ -13,6 +13,7 @@ from pathlib import Path
 from typing import Any
 
 import jax
+import numpy as np
 import orbax.checkpoint as ocp
 
 PyTree = Any
@@ -23,15 +24,28 @@ class Checkpointer:
 
     def __init__(self, directory: Path, *, keep: int):
         self.directory = Path(directory).absolute()
+        # With jax.distributed each process checkpoints its own runs into its own folder: orbax must treat
+        # this process as the only one (no cross-host barriers, this host writes the metadata).
+        me = jax.process_index()
+        # ... and orbax refuses process-local jax.Arrays in a multi-process job: save host copies then
+        self._host_copies = jax.process_count() > 1
+        multiprocessing = ocp.options.MultiprocessingOptions(
+            primary_host=me, active_processes={me}, barrier_sync_key_prefix=f"olbo-process-{me}"
+        )
         self._manager = ocp.CheckpointManager(
             self.directory,
-            options=ocp.CheckpointManagerOptions(max_to_keep=keep, create=True, enable_async_checkpointing=False),
+            options=ocp.CheckpointManagerOptions(
+                max_to_keep=keep, create=True, enable_async_checkpointing=False,
+                multiprocessing_options=multiprocessing,
+            ),
         )
 
     def steps(self) -> list[int]:
         return sorted(self._manager.all_steps())
 
     def save(self, stages_done: int, state: PyTree) -> None:
+        if self._host_copies:
+            state = jax.device_get(state)
         self._manager.save(stages_done, args=ocp.args.StandardSave(state))
         self._manager.wait_until_finished()
 
@@ -41,7 +55,10 @@ class Checkpointer:
         ``like`` gives the structure, shapes, dtypes and shardings. A damaged checkpoint (a truncated or
         missing file) is reported on stderr and the next older one is tried.
         """
-        abstract = jax.tree_util.tree_map(ocp.utils.to_shape_dtype_struct, like)
+        if self._host_copies:
+            abstract = jax.tree_util.tree_map(lambda x: np.zeros(x.shape, x.dtype), like)
+        else:
+            abstract = jax.tree_util.tree_map(ocp.utils.to_shape_dtype_struct, like)
         for step in reversed(self.steps()):
             try:
                 state = self._manager.restore(step, args=ocp.args.StandardRestore(abstract))
@@ -52,6 +69,8 @@ class Checkpointer:
                     file=sys.stderr,
                 )
                 continue
+            if self._host_copies:
+                state = jax.tree_util.tree_map(lambda x, l: jax.device_put(x, l.sharding), state, like)
             return step, state
         return None
 

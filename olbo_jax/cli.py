@@ -192,6 +192,9 @@ def _cmd_train(args) -> int:
 
         # before anything touches a JAX backend (importing MJX does)
         jax.distributed.initialize(args.coordinator, num_processes=args.num_processes, process_id=args.process_id)
+        jax.devices()  # every process builds its backend now, together, not whenever its first program runs
+        # arrays made without a device (MJX's model, constants) go to this process's own first device
+        jax.config.update("jax_default_device", jax.local_devices()[0])
     from olbo_jax import config as cfg
     from olbo_jax import train
 

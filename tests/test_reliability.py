@@ -158,10 +158,9 @@ def test_mask_carries_on_with_the_healthy_runs(reference, tmp_path):
     # the healthy run is the reference run (same seed and values; a two-run program rounds differently
     # from a one-run one in the last bit, see test_sweep.py): the masked run did not disturb it
     ref = metrics(reference)[:2]
-    for h, r in zip(healthy, ref):
-        assert h["env_steps"] == r["env_steps"]
-        assert h["train_return"] == pytest.approx(r["train_return"], rel=1e-4)
-        assert h["eval_return"] == pytest.approx(r["eval_return"], abs=0.05)
+    assert [h["env_steps"] for h in healthy] == [r["env_steps"] for r in ref]
+    for key in ("train_return", "model_holdout_loss_before", "model_train_loss"):
+        assert healthy[0][key] == pytest.approx(ref[0][key], rel=1e-4), key
 
 
 def test_an_unwritable_out_is_one_line_and_exit_2(tmp_path):

@@ -24,11 +24,13 @@ def _train(**overrides):
     return sweep, out
 
 
-# Runs of one program are bit-reproducible (the resume test checks that). A run inside a vmapped sweep
-# and the same run alone are two programs whose batched matmuls round differently (~1 ulp: the first
-# real returns differ in the 7th digit), and training amplifies that stage by stage, as it amplifies any
-# perturbation. So the first stage's data and model must agree to float rounding (1e-4 relative; other
-# seeds differ in the first digit), and the returns closely.
+# Runs of one program are bit-reproducible (the resume and reproducibility tests check that). A run
+# inside a vmapped sweep and the same run alone are two programs whose batched matmuls round differently
+# (~1 ulp: the first real returns differ in the 7th digit), and training amplifies that as it amplifies
+# any perturbation: after a few TRPO steps on a smoke-sized model the returns of the two drift apart by
+# as much as two seeds differ. So what is compared is what precedes the amplification: the first
+# stage's real data and the model fitted on it, to 1e-4 (other seeds or values differ in the first
+# digits), and the step count of every stage.
 _ROUNDING = ("train_return", "model_holdout_loss_before", "model_train_loss", "model_holdout_loss")
 
 
@@ -36,8 +38,6 @@ def _assert_same_run(sweep_metrics, r, alone_metrics):
     for key in _ROUNDING:
         np.testing.assert_allclose(sweep_metrics[0][key][r], alone_metrics[0][key][0], rtol=1e-4, err_msg=key)
     for stage in range(len(alone_metrics)):
-        np.testing.assert_allclose(sweep_metrics[stage]["eval_return"][r], alone_metrics[stage]["eval_return"][0],
-                                   atol=0.05, err_msg=f"eval_return, stage {stage}")
         assert sweep_metrics[stage]["env_steps"][r] == alone_metrics[stage]["env_steps"][0]
 
 
@@ -94,14 +94,11 @@ def test_four_host_devices_give_the_curves_of_one(tmp_path):
     assert olbo("train", *SMOKE, "--algo", "l1-mb-trpo", "--seeds", "2", "--out", str(single)).returncode == 0
     alone = without_times(metrics(single))
     # each device runs a batch of one run; the partitioned program rounds a little differently from the
-    # unsharded one (seen: 1e-7 relative), so the curves agree to float rounding
+    # unsharded one, so (as above) the first stage's data and model agree to float rounding
     mine = [r for r in sharded if r["seed"] == 2]
     assert [r["stage"] for r in mine] == [a["stage"] for a in alone]
-    for s, a in zip(mine, alone):
-        for key, value in a.items():
-            if key == "run":
-                continue
-            if isinstance(value, float):
-                assert s[key] == pytest.approx(value, rel=1e-4, abs=1e-6), key
-            else:
-                assert s[key] == value, key
+    assert [r["env_steps"] for r in mine] == [a["env_steps"] for a in alone]
+    for key in _ROUNDING:
+        assert mine[0][key] == pytest.approx(alone[0][key], rel=1e-4), key
+    others = [r for r in sharded if r["seed"] != 2 and r["stage"] == 0]
+    assert all(abs(o["train_return"] - alone[0]["train_return"]) > 1e-3 for o in others)

@@ -82,13 +82,16 @@ class MjxEnv(brax_base.Env):
         if reset_noise_scale < 0:
             raise ValueError(f"reset_noise_scale must be >= 0, got {reset_noise_scale}")
         self.mj_model = mj_model
-        self.mjx_model = mjx.put_model(mj_model)
+        # this process's first device: under jax.distributed, MJX's default (global device 0) may belong
+        # to another host
+        device = jax.local_devices()[0]
+        self.mjx_model = mjx.put_model(mj_model, device=device)
         self.n_frames = int(n_frames)
         self.episode_length = int(episode_length)
         self.reset_noise_scale = float(reset_noise_scale)
         ctrlrange = jnp.asarray(mj_model.actuator_ctrlrange, jnp.float32)
         self._ctrl_lo, self._ctrl_hi = ctrlrange[:, 0], ctrlrange[:, 1]
-        self._data0 = mjx.make_data(self.mjx_model)
+        self._data0 = mjx.make_data(self.mjx_model, device=device)
         self._obs_size = int(jax.eval_shape(self._observe, self._data0, jax.random.PRNGKey(0)).shape[-1])
 
     # --- brax Env API -------------------------------------------------------------------------------
