@@ -12,7 +12,7 @@ let it finish):
 4. TRPO iterations/s at batch 4000 (``trpo_throughput``);
 5. the wall time of a paper-preset stage, per algorithm and env, each phase, against the raw-MJX time of
    the same real episodes (150 exploration + 10 evaluation episodes of 200 steps for HalfCheetah);
-6. sweep scaling: the stage time of 8 and 32 vmapped seeds against one;
+6. sweep scaling: the stage time of 8, 32 and 128 vmapped seeds against one;
 7. the compile time of the stage (first stage minus a steady one).
 
 Each section's rows go to ``DIR/throughput.jsonl`` as they finish; the summary table prints last.
@@ -25,7 +25,6 @@ import contextlib
 import io
 import json
 import platform
-import statistics
 import sys
 import time
 from pathlib import Path
@@ -68,16 +67,14 @@ def stage_timing(env: str, algo: str, seeds: int, preset: str, **overrides) -> d
     from olbo_jax import config as cfg
     from olbo_jax.sweep import Sweep
 
-    config = cfg.make_config(env, algo, preset, seeds=tuple(range(seeds)), stages=3, **overrides)
+    config = cfg.make_config(env, algo, preset, seeds=tuple(range(seeds)), stages=2, **overrides)
     sweep = Sweep(config)
     state = sweep.init()
     jax.block_until_ready(state)
     state, _, first = sweep.run_stage(state)
-    steady = []
-    for _ in range(2):
-        state, metrics, times = sweep.run_stage(state)
-        steady.append(times)
-    phases = {k: statistics.median(t[k] for t in steady) for k in steady[0]}
+    # one steady stage: every stage does the same work (fixed fit and TRPO step counts), so the first
+    # stage's excess over it is the compile time (section 7)
+    state, metrics, phases = sweep.run_stage(state)
     return {
         "env": env, "algo": algo, "seeds": seeds, "preset": preset,
         "first_stage_s": first["time_stage"], "compile_s": first["time_stage"] - phases["time_stage"],
@@ -118,24 +115,30 @@ def main(argv=None) -> list[dict]:
     plan = []
     if 1 in args.sections:
         plan.append(("1 rollout", 120, lambda: _quiet(rollout_throughput.main, small or ["--env", "halfcheetah", "--batch", "1024", "8192", "65536", "--steps", "50"])[0]))
-    if 2 in args.sections:
-        plan.append(("2-3 dynamics", 90, lambda: _quiet(dynamics_throughput.main, small)[0]))
-    if 4 in args.sections:
-        plan.append(("4 trpo", 60, lambda: _quiet(trpo_throughput.main, small or ["--parallel", "1", "32"])[0]))
-    stage_plan = [("halfcheetah", "l1-mb-trpo", 1), ("halfcheetah", "olbo", 1)]
-    if 6 in args.sections:
-        stage_plan.append(("halfcheetah", "l1-mb-trpo", 32))
-    stage_plan += [("halfcheetah", "mf-trpo", 1), ("swimmer", "l1-mb-trpo", 1)]
-    if 6 in args.sections:
-        stage_plan.append(("halfcheetah", "l1-mb-trpo", 8))
     if 5 in args.sections and not args.small:
         plan.append(("5 raw MJX of the stage's episodes", 60, lambda: [{
             "env": "halfcheetah", "raw_mjx_s": _raw_episodes_time("halfcheetah", [150, 10], 200),
             "what": "150 + 10 episodes of 200 steps, raw vmap(mjx.step)"}]))
-    for env, algo, seeds in stage_plan:
-        if 5 in args.sections or seeds > 1:
-            section = f"{'6 sweep' if seeds > 1 else '5 stage'} {algo} {env} x{seeds}"
-            plan.append((section, 150, lambda env=env, algo=algo, seeds=seeds: [stage_timing(env, algo, seeds, preset)]))
+
+    def stage_section(env: str, algo: str, seeds: int, need: float):
+        if 5 in args.sections or (seeds > 1 and 6 in args.sections):
+            name = f"{'6 sweep' if seeds > 1 else '5 stage'} {algo} {env} x{seeds}"
+            plan.append((name, need, lambda: [stage_timing(env, algo, seeds, preset)]))
+
+    # stage timings first: sections 2-4 have earlier GPU rows in RESULTS.md, these do not
+    stage_section("halfcheetah", "l1-mb-trpo", 1, 80)
+    stage_section("halfcheetah", "olbo", 1, 120)
+    if 6 in args.sections:
+        stage_section("halfcheetah", "l1-mb-trpo", 32, 120)
+    stage_section("halfcheetah", "mf-trpo", 1, 120)
+    if 2 in args.sections:
+        plan.append(("2-3 dynamics", 90, lambda: _quiet(dynamics_throughput.main, small)[0]))
+    if 4 in args.sections:
+        plan.append(("4 trpo", 60, lambda: _quiet(trpo_throughput.main, small or ["--parallel", "1", "32"])[0]))
+    stage_section("swimmer", "l1-mb-trpo", 1, 80)
+    if 6 in args.sections:
+        stage_section("halfcheetah", "l1-mb-trpo", 8, 80)
+        stage_section("halfcheetah", "l1-mb-trpo", 128, 200)
     for name, need, fn in plan:
         if clock.left() < need:
             record(name, [{"skipped": f"{clock.left():.0f} s left, about {need} s needed"}])

@@ -16,6 +16,7 @@ from __future__ import annotations
 import argparse
 import csv
 import json
+import math
 import sys
 import time
 from pathlib import Path
@@ -27,7 +28,7 @@ MODEL_BASED = ("olbo", "l1-mb-trpo", "l2-mb-trpo", "mse-mb-trpo")
 # episodes x 200 steps = 3e4 per stage, to ~7e5 (24 stages); Swimmer 60 x 200 = 1.2e4, to ~1.6e5 (14).
 FIGURES = {
     "figure1": [(f"fig1-{env}-{algo}", env, algo, 5, stages, {})
-                for env, stages in (("halfcheetah", 24), ("swimmer", 14)) for algo in (*MODEL_BASED, "mf-trpo")],
+                for env, stages in (("halfcheetah", 24), ("swimmer", 14)) for algo in (*MODEL_BASED[1:], "olbo", "mf-trpo")],
     "figure2": [("fig2-noisy-l1", "noisy-halfcheetah", "l1-mb-trpo", 4, 47, {}),
                 ("fig2-noisy-l1-dg", "noisy-halfcheetah", "l1-mb-trpo", 4, 47, {"dg_coef": (1e-3,)})],
     "horizon1000": [(f"h1000-{algo}", "halfcheetah", algo, 4, 7, {"episode_length": 1000, "episodes_per_stage": 30,
@@ -36,13 +37,19 @@ FIGURES = {
 }
 
 
-def run(figure: str, root: Path, budget: float) -> int:
+def run(figure: str, root: Path, budget: float, fraction: float = 1.0) -> int:
+    """Trains ``figure``'s jobs in order, each to ``ceil(fraction * stages)`` stages, until ``budget`` s.
+
+    A ``fraction`` below 1 takes every job part of the way first (breadth first over calls: 0.25, then
+    0.5, ... then 1), so that a figure cut short by the device budget still has every method on it.
+    """
     from olbo_jax import config as cfg
     from olbo_jax import runlog, train
 
     deadline = time.monotonic() + budget
     for name, env, algo, seeds, stages, overrides in FIGURES[figure]:
         out = root / name
+        stages = min(stages, max(1, math.ceil(fraction * stages)))
         done = len(runlog.read_metrics(out / runlog.METRICS_FILE)) // seeds if out.exists() else 0
         if done >= stages:
             continue
@@ -50,7 +57,7 @@ def run(figure: str, root: Path, budget: float) -> int:
             print(f"experiments: budget spent before {name}", file=sys.stderr)
             return 130
         config = cfg.make_config(env, algo, "paper", seeds=tuple(range(seeds)), stages=stages, **overrides)
-        status = train.train(config, out, resume=runlog.holds_run(out), progress=True, deadline=deadline)
+        status = train.train(config, out, resume=runlog.holds_run(out), progress=sys.stderr.isatty(), deadline=deadline)
         if status != 0:
             return status
     return 0
@@ -89,11 +96,12 @@ def main(argv=None) -> int:
     p.add_argument("--root", type=Path, default=Path("experiments/runs"))
     p.add_argument("--results", type=Path, default=Path("experiments/results"))
     p.add_argument("--budget", type=float, default=540.0, help="seconds; stops at a stage boundary after it")
+    p.add_argument("--fraction", type=float, default=1.0, help="train each job to this part of its stages")
     args = p.parse_args(argv)
     if args.what == "report":
         report(args.root, args.results)
         return 0
-    return run(args.what, args.root, args.budget)
+    return run(args.what, args.root, args.budget, args.fraction)
 
 
 if __name__ == "__main__":
