@@ -63,16 +63,65 @@ def run(figure: str, root: Path, budget: float, fraction: float = 1.0) -> int:
     return 0
 
 
-def report(root: Path, results: Path) -> None:
+# the "stated return" of the steps-to-reach column, per env (about half the paper's best curves reach)
+REACH = {"halfcheetah": 300.0, "swimmer": 30.0, "noisy-halfcheetah": 200.0}
+
+
+def job_summary(run_dir: Path) -> dict:
+    """Final and best mean return (+- std over seeds), steps and wall seconds to reach :data:`REACH`.
+
+    ``wall_s`` sums the stages' wall times of one run (every run of a job shares one program), the first
+    stage's compile included.
+    """
     from olbo_jax import plot, runlog
 
+    meta = json.loads((run_dir / runlog.CONFIG_FILE).read_text())
+    env = meta["config"]["env"]
+    (label, (x, mean, std, n)), = plot.curves([run_dir]).items()
+    rows = runlog.read_metrics(run_dir / runlog.METRICS_FILE)
+    first = min(r["run"] for r in rows)
+    walls = np.cumsum([r["time_stage"] for r in sorted(rows, key=lambda r: r["stage"]) if r["run"] == first])
+    reach = REACH.get(env, float("inf"))
+    hit = np.flatnonzero(mean >= reach)
+    best = int(np.argmax(mean)) if len(mean) else None
+    return {
+        "job": run_dir.name, "env": env, "algo": meta["config"]["algo"], "label": label, "seeds": n,
+        "card": meta.get("device_kind", meta.get("devices", ["?"])[0]),
+        "env_steps": int(x[-1]) if len(x) else 0, "stages": len(x),
+        "final": (float(mean[-1]), float(std[-1])) if len(x) else None,
+        "best": (float(mean[best]), float(std[best]), int(x[best])) if best is not None else None,
+        "reach": reach, "steps_to_reach": int(x[hit[0]]) if len(hit) else None,
+        "wall_to_reach_s": float(walls[hit[0]]) if len(hit) else None,
+        "wall_s": float(walls[len(x) - 1]) if len(x) else 0.0,
+    }
+
+
+def _row(j: dict) -> str:
+    pm = lambda v: f"{v[0]:.1f} +- {v[1]:.1f}" if v else "-"
+    reach = f"{j['steps_to_reach']:,} ({j['wall_to_reach_s']:.0f} s)" if j["steps_to_reach"] is not None else "not reached"
+    best = f"{pm(j['best'])} at {j['best'][2]:,}" if j["best"] else "-"
+    return (f"| {j['env']} | {j['algo']} | {j['seeds']} | {j['env_steps']:,} | {pm(j['final'])} | {best} | "
+            f"{j['reach']:g}: {reach} | {j['wall_s']:.0f} | {j['card']} |")
+
+
+def report(root: Path, results: Path) -> list[dict]:
+    """Plots (one per figure and env), curves as CSV, ``table.md`` and ``summary.json`` under ``results``."""
+    from olbo_jax import plot
+
     results.mkdir(parents=True, exist_ok=True)
-    table = ["| job | env | algo | seeds | env steps | final return | best return | wall s |", "|---|---|---|---|---|---|---|---|"]
+    table = ["| env | algo | seeds | env steps | final return | best return (at steps) | steps to reach (wall) | wall s | card |",
+             "|---|---|---|---|---|---|---|---|---|"]
+    summaries = []
     for figure, jobs in FIGURES.items():
         dirs = [root / j[0] for j in jobs if (root / j[0] / "metrics.jsonl").exists()]
+        dirs = [d for d in dirs if plot.curves([d]) and len(next(iter(plot.curves([d]).values()))[0])]
         if not dirs:
             continue
-        plot.plot_runs(dirs, output=results / f"{figure}.png")
+        by_env: dict[str, list[Path]] = {}
+        for d in dirs:
+            by_env.setdefault(json.loads((d / "config.json").read_text())["config"]["env"], []).append(d)
+        for env, env_dirs in by_env.items():
+            plot.plot_runs(env_dirs, output=results / f"{figure}-{env}.png")
         with open(results / f"{figure}.csv", "w", newline="") as f:
             w = csv.writer(f)
             w.writerow(["job", "env_steps", "mean_eval_return", "std_eval_return", "seeds"])
@@ -80,14 +129,13 @@ def report(root: Path, results: Path) -> None:
                 for label, (x, mean, std, n) in plot.curves([d]).items():
                     for xi, mi, si in zip(x, mean, std):
                         w.writerow([d.name, int(xi), f"{mi:.4f}", f"{si:.4f}", n])
-                    rows = runlog.read_metrics(d / runlog.METRICS_FILE)
-                    wall = sum(r["time_stage"] for r in rows if r["run"] == 0)
-                    final = [r["eval_return"] for r in rows if r["stage"] == max(q["stage"] for q in rows)]
-                    table.append(f"| {d.name} | {json.loads((d / 'config.json').read_text())['config']['env']} | {label} | {n} | "
-                                 f"{int(x[-1]) if len(x) else 0} | {np.mean(final):.1f} +- {np.std(final):.1f} | "
-                                 f"{np.max(mean) if len(mean) else float('nan'):.1f} | {wall:.0f} |")
+        for d in dirs:
+            summaries.append(dict(job_summary(d), figure=figure))
+            table.append(_row(summaries[-1]))
     (results / "table.md").write_text("\n".join(table) + "\n")
+    (results / "summary.json").write_text(json.dumps(summaries, indent=1) + "\n")
     print("\n".join(table))
+    return summaries
 
 
 def main(argv=None) -> int:

@@ -201,7 +201,7 @@ def train(
         if not resume:
             runlog.write_json_atomic(
                 out / runlog.CONFIG_FILE,
-                {"config": config.to_json(), "versions": versions(), "devices": [str(d) for d in sweep.devices],
+                {"config": config.to_json(), "versions": versions(), "devices": [str(d) for d in sweep.devices], "device_kind": sweep.devices[0].device_kind,
                  "runs": sweep.runs, "sweepable": list(SWEEPABLE),
                  "process": {"index": process_index, "count": process_count}},
             )
