@@ -32,10 +32,12 @@ class Checkpointer:
         multiprocessing = ocp.options.MultiprocessingOptions(
             primary_host=me, active_processes={me}, barrier_sync_key_prefix=f"olbo-process-{me}"
         )
+        # newer orbax refuses create=True together with active_processes: make the folder here
+        Path(self.directory).mkdir(parents=True, exist_ok=True)
         self._manager = ocp.CheckpointManager(
             self.directory,
             options=ocp.CheckpointManagerOptions(
-                max_to_keep=keep, create=True, enable_async_checkpointing=False,
+                max_to_keep=keep, create=False, enable_async_checkpointing=False,
                 multiprocessing_options=multiprocessing,
             ),
         )
