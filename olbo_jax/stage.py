@@ -89,9 +89,9 @@ class Stage(NamedTuple):
     init: Callable[[jax.Array], TrainState]  # key -> state
     collect: Phase
     fit_model: Phase
-    improve_policy: Phase
+    improve_policy: Phase  # also takes an optional unbatched stage counter (see _improve_policy)
     evaluate: Phase
-    step: Phase  # the four in order: one program for the whole stage
+    step: Phase  # the four in order: one program for the whole stage (same optional counter)
     phase_names: tuple[str, ...]
 
 
@@ -464,17 +464,21 @@ def _warmup_phase(s: _Setup, hp: HParams, state: TrainState) -> tuple[TrainState
     return state, {**metrics, **{k: jnp.zeros(()) for k in _JOINT_ONLY}}
 
 
-def _improve_policy(s: _Setup, state: TrainState, hp: HParams) -> tuple[TrainState, Metrics]:
+def _improve_policy(
+    s: _Setup, state: TrainState, hp: HParams, stage: jax.Array | None = None
+) -> tuple[TrainState, Metrics]:
     """Phase 3: TRPO iterations, on imagined batches (model-based) or real ones (mf-trpo).
 
     OLBO: stages ``< warmup_stages`` run L1-MB-TRPO's phase, later ones the joint phase; the choice is a
-    ``lax.cond`` on the traced stage counter, so both are one program (under ``vmap`` the counter is
-    batched and XLA evaluates both branches, selecting per run).
+    ``lax.cond`` on the traced stage counter, so both are one program. ``stage`` (int32 scalar) overrides
+    ``state.stage`` as the counter: a sweep passes it unbatched (every run of a sweep is at the same
+    stage), so under ``vmap`` the cond stays a branch and only the taken phase runs; with a batched
+    counter XLA would evaluate both phases and select per run.
     """
     if not s.config.is_olbo:
         return _policy_phase(s, hp, state)
     state, metrics = jax.lax.cond(
-        state.stage < s.config.warmup_stages,
+        (state.stage if stage is None else stage) < s.config.warmup_stages,
         functools.partial(_warmup_phase, s, hp),
         functools.partial(_joint_phase, s, hp),
         state,
@@ -497,10 +501,13 @@ def _evaluate(s: _Setup, state: TrainState, hp: HParams) -> tuple[TrainState, Me
     return state.replace(stage=state.stage + 1), metrics
 
 
-def _step(phases: tuple[Phase, ...], state: TrainState, hp: HParams) -> tuple[TrainState, Metrics]:
+def _step(
+    phases: tuple[Phase, ...], state: TrainState, hp: HParams, stage: jax.Array | None = None
+) -> tuple[TrainState, Metrics]:
+    """The four phases in order; ``stage`` goes to phase 3 (see :func:`_improve_policy`)."""
     metrics: Metrics = {}
-    for phase in phases:
-        state, m = phase(state, hp)
+    for i, phase in enumerate(phases):
+        state, m = phase(state, hp, stage) if i == 2 else phase(state, hp)
         metrics.update(m)
     return state, metrics
 

@@ -87,13 +87,20 @@ class Sweep:
         self.hparams: HParams = jax.device_put(stack_hparams(self.runs), self.sharding)
         # donation lets XLA update the buffer in place; the CPU backend ignores it with a warning
         donate = (0,) if self.devices[0].platform != "cpu" else ()
-        s = self.sharding
+        s, rep = self.sharding, NamedSharding(self.mesh, PartitionSpec())
         self._init = jax.jit(jax.vmap(self.stage.init), out_shardings=s)
         self._phases = [
             jax.jit(jax.vmap(p), in_shardings=(s, s), out_shardings=(s, s), donate_argnums=donate)
-            for p in (self.stage.collect, self.stage.fit_model, self.stage.improve_policy, self.stage.evaluate)
+            for p in (self.stage.collect, self.stage.fit_model)
         ]
-        self._step = jax.jit(jax.vmap(self.stage.step), in_shardings=(s, s), out_shardings=(s, s), donate_argnums=donate)
+        # phase 3 and the fused step take the stage counter unbatched: every run of a sweep is at the same
+        # stage, so OLBO's warm-up/joint ``lax.cond`` stays a branch under vmap (stage.py, _improve_policy)
+        self._phases.append(jax.jit(jax.vmap(self.stage.improve_policy, in_axes=(0, 0, None)),
+                                    in_shardings=(s, s, rep), out_shardings=(s, s), donate_argnums=donate))
+        self._phases.append(jax.jit(jax.vmap(self.stage.evaluate), in_shardings=(s, s), out_shardings=(s, s),
+                                    donate_argnums=donate))
+        self._step = jax.jit(jax.vmap(self.stage.step, in_axes=(0, 0, None)), in_shardings=(s, s, rep),
+                             out_shardings=(s, s), donate_argnums=donate)
 
     @property
     def num_runs(self) -> int:
@@ -124,13 +131,15 @@ class Sweep:
         times: dict[str, float] = {}
         metrics: dict[str, Any] = {}
         t_stage = time.perf_counter()
+        # the shared stage counter (runs start and stop together); one scalar read, before any work
+        stage = jax.device_get(state.stage[0])
         if fused:
-            state, metrics = self._step(state, self.hparams)
+            state, metrics = self._step(state, self.hparams, stage)
             _wait(state)
         else:
-            for name, phase in zip(self.stage.phase_names, self._phases):
+            for i, (name, phase) in enumerate(zip(self.stage.phase_names, self._phases)):
                 t0 = time.perf_counter()
-                state, m = phase(state, self.hparams)
+                state, m = phase(state, self.hparams, stage) if i == 2 else phase(state, self.hparams)
                 _wait(state)
                 times[f"time_{name}"] = time.perf_counter() - t0
                 metrics.update(m)

@@ -372,3 +372,17 @@ def test_l1_mb_trpo_with_the_discrepancy_loss_on_noisy_halfcheetah(tmp_path):
         assert r["dg_eps_max"] >= r["dg_eps1"]
     # smoke: the critic trains in stage 0 and is frozen after it; the loss term weighs in from stage 1
     assert [r["dg_active"] for r in rows] == [0.0, 1.0]
+
+
+def test_a_sweep_s_shared_stage_counter_keeps_olbo_s_phase_choice_a_branch():
+    """Under vmap a batched predicate turns ``lax.cond`` into both branches and a select; the sweep passes
+    the stage counter unbatched, so only the warm-up or the joint phase runs (traced, not compiled)."""
+    from olbo_jax.sweep import Sweep
+
+    config = cfg.make_config("halfcheetah", "olbo", "smoke", seeds=(0, 1))
+    sweep = Sweep(config)
+    state = sweep.abstract_state()
+    shared = jax.make_jaxpr(jax.vmap(sweep.stage.improve_policy, in_axes=(0, 0, None)))(state, sweep.hparams, jnp.int32(0))
+    batched = jax.make_jaxpr(jax.vmap(sweep.stage.improve_policy))(state, sweep.hparams)
+    assert "cond" in {e.primitive.name for e in shared.jaxpr.eqns}
+    assert "cond" not in {e.primitive.name for e in batched.jaxpr.eqns}
