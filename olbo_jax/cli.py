@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import os
 import sys
 import time
 from pathlib import Path
@@ -123,6 +124,9 @@ def _build_parser() -> argparse.ArgumentParser:
     train.add_argument("--no-progress", action="store_true", help="no progress bar or lines on stderr")
     train.add_argument("--on-nonfinite", choices=("stop", "mask"), default="stop",
                        help="a NaN or Inf in a run: stop everything (exit 3, default) or mask that run and carry on")
+    train.add_argument("--compile-cache", default=None, metavar="DIR|off",
+                       help="JAX's persistent compilation cache (default: $JAX_COMPILATION_CACHE_DIR, else "
+                       "$XDG_CACHE_HOME/olbo-jax/xla): a rerun of the same shapes skips most compiling; off: none")
     dist = train.add_argument_group(
         "many hosts (jax.distributed; off by default)",
         "With --num-processes > 1 each process calls jax.distributed.initialize, trains every N-th run of the "
@@ -182,14 +186,29 @@ def _cmd_rollout(args) -> int:
     return 0
 
 
+def compile_cache_dir(option: str | None, environ=os.environ) -> str | None:
+    """The persistent compilation cache ``olbo train`` uses: ``--compile-cache``, else JAX's own
+    ``JAX_COMPILATION_CACHE_DIR``, else ``$XDG_CACHE_HOME/olbo-jax/xla`` (``~/.cache`` by default); ``off``:
+    none. On an H100 it takes a rerun's first HalfCheetah stage from 81 s to 30 s (benchmarks/RESULTS.md).
+    """
+    if option is not None:
+        return None if option == "off" else option
+    if environ.get("JAX_COMPILATION_CACHE_DIR"):
+        return environ["JAX_COMPILATION_CACHE_DIR"]
+    return os.path.join(environ.get("XDG_CACHE_HOME") or os.path.expanduser("~/.cache"), "olbo-jax", "xla")
+
+
 def _cmd_train(args) -> int:
+    import jax
+
+    cache = compile_cache_dir(args.compile_cache)
+    # an unusable folder only costs the cache: JAX warns and compiles as usual
+    jax.config.update("jax_compilation_cache_dir", cache)
     if args.num_processes > 1:
         if args.coordinator is None:
             raise UsageError("olbo train: --num-processes > 1 needs --coordinator HOST:PORT")
         if not 0 <= args.process_id < args.num_processes:
             raise UsageError(f"olbo train: --process-id must be in [0, {args.num_processes}), got {args.process_id}")
-        import jax
-
         # before anything touches a JAX backend (importing MJX does)
         jax.distributed.initialize(args.coordinator, num_processes=args.num_processes, process_id=args.process_id)
         jax.devices()  # every process builds its backend now, together, not whenever its first program runs

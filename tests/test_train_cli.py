@@ -138,3 +138,24 @@ def test_plot_draws_a_png(smoke_run, tmp_path):
     proc = olbo("plot", str(smoke_run("l1-mb-trpo")), str(smoke_run("mf-trpo")), "--output", str(png))
     assert proc.returncode == 0, proc.stderr
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and png.stat().st_size > 5000
+
+
+def test_the_compilation_cache_folder_follows_option_then_jax_s_variable_then_xdg(tmp_path):
+    import jax
+
+    from olbo_jax import cli
+
+    env = {"XDG_CACHE_HOME": "/x", "JAX_COMPILATION_CACHE_DIR": "/j"}
+    assert cli.compile_cache_dir("/o", env) == "/o"
+    assert cli.compile_cache_dir("off", env) is None
+    assert cli.compile_cache_dir(None, env) == "/j"
+    assert cli.compile_cache_dir(None, {"XDG_CACHE_HOME": "/x"}) == "/x/olbo-jax/xla"
+    assert cli.compile_cache_dir(None, {}).endswith("/.cache/olbo-jax/xla")
+    # olbo train sets it before anything else (here the unknown env then stops the run: exit 2)
+    before = jax.config.jax_compilation_cache_dir
+    try:
+        code = cli.main(["train", "--env", "nope", "--out", str(tmp_path / "r"), "--compile-cache", str(tmp_path / "c")])
+        assert code == 2 and jax.config.jax_compilation_cache_dir == str(tmp_path / "c")
+    finally:
+        jax.config.update("jax_compilation_cache_dir", before)
+    assert not (tmp_path / "r").exists()
