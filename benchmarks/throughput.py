@@ -88,8 +88,14 @@ def main(argv=None) -> list[dict]:
     p.add_argument("--budget", type=float, default=540.0, help="seconds for the whole suite")
     p.add_argument("--small", action="store_true", help="CPU sizes everywhere (smoke preset stages)")
     p.add_argument("--sections", nargs="+", type=int, default=[1, 2, 4, 5, 6])
+    p.add_argument("--resume", action="store_true",
+                   help="skip the sections that DIR/throughput.jsonl already holds (a run cut off by its time limit)")
     args = p.parse_args(argv)
     args.out.mkdir(parents=True, exist_ok=True)
+    done = set()
+    if args.resume and (args.out / "throughput.jsonl").exists():
+        done = {r["section"] for r in map(json.loads, (args.out / "throughput.jsonl").read_text().splitlines())
+                if "skipped" not in r and "error" not in r}
     log = open(args.out / "throughput.jsonl", "a")
     clock = _Clock(args.budget)
     dev = jax.devices()[0]
@@ -123,7 +129,9 @@ def main(argv=None) -> list[dict]:
     def stage_section(env: str, algo: str, seeds: int, need: float):
         if 5 in args.sections or (seeds > 1 and 6 in args.sections):
             name = f"{'6 sweep' if seeds > 1 else '5 stage'} {algo} {env} x{seeds}"
-            plan.append((name, need, lambda: [stage_timing(env, algo, seeds, preset)]))
+            # OLBO: joint stages from the start (warmup_stages 0), so both timed stages are joint ones
+            extra = {"warmup_stages": 0} if algo == "olbo" else {}
+            plan.append((name, need, lambda: [stage_timing(env, algo, seeds, preset, **extra)]))
 
     # stage timings first: sections 2-4 have earlier GPU rows in RESULTS.md, these do not
     stage_section("halfcheetah", "l1-mb-trpo", 1, 80)
@@ -140,6 +148,8 @@ def main(argv=None) -> list[dict]:
         stage_section("halfcheetah", "l1-mb-trpo", 8, 80)
         stage_section("halfcheetah", "l1-mb-trpo", 128, 200)
     for name, need, fn in plan:
+        if name in done:
+            continue
         if clock.left() < need:
             record(name, [{"skipped": f"{clock.left():.0f} s left, about {need} s needed"}])
             continue
@@ -150,7 +160,8 @@ def main(argv=None) -> list[dict]:
             items = [{"error": f"{type(err).__name__}: {str(err)[:300]}"}]
         record(name, [dict(i, section_s=round(time.perf_counter() - t0, 1)) for i in items])
     log.close()
-    print("\n" + summary(rows))
+    # the summary covers every row of the file, those of a run this one resumed too
+    print("\n" + summary([json.loads(line) for line in (args.out / "throughput.jsonl").read_text().splitlines()]))
     return rows
 
 
