@@ -1,0 +1,211 @@
+"""Peer baseline: Brax's own SAC trainer (``brax.training.agents.sac.train``) on our MJX HalfCheetah.
+
+    python -m benchmarks.brax_sac --out runs/brax_sac                 # 200k env steps, 20 evaluations
+    python -m benchmarks.brax_sac --out runs/brax_sac --seed 1 --num-timesteps 400000
+    python -m benchmarks.brax_sac --out /tmp/brax_sac_small --small   # CPU-sized smoke run (< 1 min)
+
+Writes ``OUT/sac.jsonl``, one JSON line per evaluation (``env_steps``; ``eval_return``, brax's mean
+undiscounted return of one episode on each of 128 eval envs, stochastic policy as brax's default;
+``wall_s`` since the run began, before the env is built, so compilation is included; ``card``, the JAX
+device kind; ``seed``), and prints a table at the end.
+
+Hyperparameters. Brax's training colab publishes SAC configs for Hopper and Walker2d only (its
+HalfCheetah entry is PPO). We take the SAC Hopper shape (learning rate 6e-4, 128 envs, batch 512, 64
+gradient updates per actor step, replay 2^20 with 8192 prefill steps, observation normalisation, 20
+evaluations) with the usual HalfCheetah choices discount 0.99 and reward scaling 1. With 200k env steps,
+20 evaluations land at 0, 18304, 28416, ..., 48640, ..., 99200, ..., 200320 env steps: 50k, 100k and 200k
+are hit within 3%, 1% and 0.2%.
+
+Time limit. Our env counts its own steps in ``state.info["steps"]`` and sets ``done`` at its last step;
+brax's ``EpisodeWrapper`` keeps its counter under the same key and also truncates. Left alone, both would
+add 1 per step (episodes end after half their length), and brax would see our time-limit ``done`` as a
+real termination (``truncation`` 0), so SAC would stop bootstrapping at the time limit. ``_BraxTimeLimit``
+hands the time limit to brax alone: our counter never reaches brax's key, our ``done`` is dropped
+(HalfCheetah never terminates, our ``done`` is only ever the time limit), and ``EpisodeWrapper``
+truncates at ``episode_length`` with ``truncation`` 1, which brax's SAC bootstraps through.
+"""
+
+from __future__ import annotations
+
+import argparse
+import functools
+import json
+import math
+import time
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+
+def _device_put_replicated(x, devices):
+    """Each leaf stacked along a new leading axis, one slice per device (what ``pmap`` expects)."""
+    mesh = jax.sharding.Mesh(np.asarray(devices), ("devices",))
+    sharding = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("devices"))
+    return jax.tree.map(lambda a: jax.device_put(jnp.stack([jnp.asarray(a)] * len(devices)), sharding), x)
+
+
+# Brax 0.14.2's trainers (sac/ppo/apg train.py, training/pmap.py) still call jax.device_put_replicated,
+# which current JAX removed; without it SAC fails while building its training state. This is the only
+# removed JAX API they reach (jax.pmap, jax.tree_util.tree_map and jax.tree.map all still exist). Kept here,
+# in the benchmark, never in olbo_jax.
+if not hasattr(jax, "device_put_replicated"):
+    jax.device_put_replicated = _device_put_replicated
+
+# olbo_jax.envs first: it imports brax and mjx with mjx's "Failed to import warp" stdout line silenced
+from olbo_jax import envs  # noqa: E402
+
+from brax.envs.base import State, Wrapper  # noqa: E402
+from brax.training.agents.sac import networks as sac_networks  # noqa: E402
+from brax.training.agents.sac import train as sac  # noqa: E402
+
+
+def _unpmap_plain(tree):
+    """Device 0's slice of each pmapped leaf as a plain, uncommitted array (the policy params: small)."""
+    return jax.tree.map(lambda x: jnp.asarray(np.asarray(x.addressable_shards[0].data)[0]), tree)
+
+
+# Brax's evaluator is one jit whose (donated) eval state starts uncommitted and mesh-free, from a jitted
+# reset, then takes the placement of the params it is run with. Brax slices the params out of pmap's
+# outputs (sac._unpmap), and under current JAX those slices are committed and keep pmap's mesh axis in
+# their type: the eval program compiled again at the 2nd and 3rd evaluation (seen here: three 26 s
+# compiles on CPU, all counted in wall_s). Plain uncommitted params make one compile serve every eval.
+sac._unpmap = _unpmap_plain
+
+FULL = dict(
+    num_timesteps=200_000,
+    episode_length=1000,
+    num_evals=20,
+    reward_scaling=1.0,
+    normalize_observations=True,
+    action_repeat=1,
+    discounting=0.99,
+    learning_rate=6e-4,
+    num_envs=128,
+    num_eval_envs=128,
+    batch_size=512,
+    grad_updates_per_step=64,
+    max_devices_per_host=1,
+    max_replay_size=1_048_576,
+    min_replay_size=8192,
+    hidden_layer_sizes=(256, 256),
+)
+
+# about a minute on a 2-core CPU, nearly all of it compiling MJX inside brax's programs (reset, eval unroll,
+# training epoch); min_replay_size 0 leaves the prefill scan empty, which saves compiling MJX once more
+SMALL = dict(
+    FULL,
+    num_timesteps=512,
+    episode_length=50,
+    num_evals=3,
+    num_envs=8,
+    num_eval_envs=4,
+    batch_size=32,
+    grad_updates_per_step=2,
+    max_replay_size=1024,
+    min_replay_size=0,
+    hidden_layer_sizes=(32, 32),
+)
+
+
+class _BraxTimeLimit(Wrapper):
+    """Our env with its own time limit removed, so brax's ``EpisodeWrapper`` alone ends episodes.
+
+    Our ``step`` reads and writes ``info["steps"]``; brax keeps its episode counter there too. The inner
+    step sees a private zero counter, brax's counter comes back untouched, and our ``done`` (a time limit
+    only) is dropped.
+    """
+
+    def reset(self, rng: jax.Array) -> State:
+        state = self.env.reset(rng)
+        return state.replace(info={k: v for k, v in state.info.items() if k != "steps"})
+
+    def step(self, state: State, action: jax.Array) -> State:
+        info = {**state.info, "steps": jnp.zeros((), jnp.int32)}
+        nstate = self.env.step(state.replace(info=info), action)
+        info = {k: v for k, v in nstate.info.items() if k != "steps"}
+        if "steps" in state.info:
+            info["steps"] = state.info["steps"]
+        return nstate.replace(info=info, done=jnp.zeros_like(nstate.done))
+
+
+def make_env(episode_length: int) -> _BraxTimeLimit:
+    """Our MJX HalfCheetah, ready for ``brax.envs.training.wrap``."""
+    return _BraxTimeLimit(envs.make("halfcheetah", episode_length=episode_length))
+
+
+def eval_points(cfg: dict) -> list[int]:
+    """The env steps at which brax's SAC evaluates (its own arithmetic, for the docs and checks)."""
+    prefill = -(-cfg["min_replay_size"] // cfg["num_envs"]) * cfg["num_envs"]
+    epochs = max(cfg["num_evals"] - 1, 1)
+    per_epoch = math.ceil((cfg["num_timesteps"] - prefill) / (epochs * cfg["num_envs"])) * cfg["num_envs"]
+    return [0] + [prefill + k * per_epoch for k in range(1, epochs + 1)]
+
+
+def train(cfg: dict, seed: int, on_eval) -> None:
+    """Runs brax's SAC with ``cfg``; ``on_eval(env_steps, metrics)`` after every evaluation."""
+    kwargs = {k: v for k, v in cfg.items() if k != "hidden_layer_sizes"}
+    network_factory = functools.partial(sac_networks.make_sac_networks, hidden_layer_sizes=cfg["hidden_layer_sizes"])
+    sac.train(
+        environment=make_env(cfg["episode_length"]),  # brax evaluates on the same env, wrapped anew
+        seed=seed,
+        network_factory=network_factory,
+        progress_fn=on_eval,
+        **kwargs,
+    )
+
+
+def run(out: Path, cfg: dict, seed: int) -> list[dict]:
+    """Trains, appending one row per evaluation to ``out/sac.jsonl`` as it comes; returns the rows."""
+    out.mkdir(parents=True, exist_ok=True)
+    path = out / "sac.jsonl"
+    path.write_text("")
+    card = jax.devices()[0].device_kind
+    rows: list[dict] = []
+    start = time.perf_counter()
+
+    def on_eval(env_steps, metrics):
+        row = dict(
+            env_steps=int(env_steps),
+            eval_return=float(metrics["eval/episode_reward"]),
+            wall_s=round(time.perf_counter() - start, 3),
+            card=card,
+            seed=seed,
+        )
+        rows.append(row)
+        with path.open("a") as f:
+            f.write(json.dumps(row) + "\n")
+        print(f"  env_steps {row['env_steps']:>8d}  eval_return {row['eval_return']:9.2f}  {row['wall_s']:8.1f} s", flush=True)
+
+    train(cfg, seed, on_eval)
+    return rows
+
+
+def print_table(rows: list[dict]) -> None:
+    print("\n| env_steps | eval_return | wall_s |")
+    print("|---|---|---|")
+    for r in rows:
+        print(f"| {r['env_steps']} | {r['eval_return']:.1f} | {r['wall_s']:.1f} |")
+
+
+def main(argv=None) -> list[dict]:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--out", type=Path, required=True, help="folder for sac.jsonl")
+    p.add_argument("--num-timesteps", type=int, default=None, help=f"env steps (default {FULL['num_timesteps']})")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--small", action="store_true", help="CPU-sized: 512 env steps, 8 envs, episodes of 50")
+    args = p.parse_args(argv)
+    cfg = dict(SMALL if args.small else FULL)
+    if args.num_timesteps is not None:
+        cfg["num_timesteps"] = args.num_timesteps
+    card = jax.devices()[0].device_kind
+    print(f"brax SAC on olbo_jax halfcheetah: {card} ({jax.default_backend()}), jax {jax.__version__}, seed {args.seed}")
+    print(f"expected evaluations at env steps {eval_points(cfg)}", flush=True)
+    rows = run(args.out, cfg, args.seed)
+    print_table(rows)
+    return rows
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,29 @@
+"""``benchmarks/brax_sac.py --small``: brax's SAC runs on our env and logs one row per evaluation."""
+
+from __future__ import annotations
+
+import json
+import math
+import sys
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+if str(ROOT) not in sys.path:  # `benchmarks` is a top-level folder, not part of the installed package
+    sys.path.insert(0, str(ROOT))
+
+
+def test_small_run_logs_evaluations(tmp_path):
+    from benchmarks import brax_sac  # imported here: it shims jax and brax for the whole process
+
+    returned = brax_sac.main(["--out", str(tmp_path), "--small", "--seed", "3"])
+    rows = [json.loads(line) for line in (tmp_path / "sac.jsonl").read_text().splitlines()]
+    assert rows == returned
+    assert len(rows) == brax_sac.SMALL["num_evals"]
+    steps = [r["env_steps"] for r in rows]
+    assert steps == brax_sac.eval_points(brax_sac.SMALL)
+    assert steps == sorted(set(steps)) and steps[-1] >= brax_sac.SMALL["num_timesteps"]
+    for r in rows:
+        assert set(r) == {"env_steps", "eval_return", "wall_s", "card", "seed"}
+        assert math.isfinite(r["eval_return"]) and r["seed"] == 3 and r["card"]
+    walls = [r["wall_s"] for r in rows]
+    assert walls == sorted(walls) and walls[0] > 0
