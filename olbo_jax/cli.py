@@ -86,6 +86,10 @@ def _add_config_options(parser: argparse.ArgumentParser) -> None:
         kwargs: dict = {"default": None, "dest": f.name, "help": f"default: {shown}"}
         if f.name in cfg.SWEEPABLE:
             kwargs.update(type=_number, nargs="+", metavar="X")
+        elif f.name == "model_loss":
+            kwargs.update(type=str, nargs="+", metavar="NORM",
+                          help=f"mb-trpo only: one or more of {', '.join(cfg.MODEL_LOSSES)}, every one trained with "
+                               "every seed in one program (the three MB-TRPO baselines at the cost of about one)")
         elif isinstance(default, bool):
             kwargs.update(type=_boolean, metavar="{true,false}")
         elif isinstance(default, tuple):

@@ -23,10 +23,12 @@ from typing import Any
 import jax.numpy as jnp
 from flax import struct
 
-ALGOS = ("l1-mb-trpo", "l2-mb-trpo", "mse-mb-trpo", "mf-trpo", "olbo")
+ALGOS = ("l1-mb-trpo", "l2-mb-trpo", "mse-mb-trpo", "mf-trpo", "olbo", "mb-trpo")
 PRESETS = ("paper", "smoke")
-# model-loss norm of each model-based algorithm (section 5: the three baselines differ only here)
+# model-loss norm of each model-based algorithm (section 5: the three baselines differ only here);
+# ``mb-trpo`` takes its norms from ``Config.model_loss``, several of them in one program
 MODEL_NORM = {"l1-mb-trpo": "l1", "l2-mb-trpo": "l2", "mse-mb-trpo": "mse", "olbo": "l1"}
+MODEL_LOSSES = ("mse", "l2", "l1")  # the order of olbo_jax.dynamics.NORMS: HParams.model_loss indexes it
 
 SWEEPABLE = (
     "model_lr",
@@ -93,6 +95,10 @@ class Config:
     dg_critic_stages: int = 3  # the critic trains in stages < this, then is frozen and D^G joins the loss
     dg_critic_steps: int = 1  # TD(0) steps per imagined TRPO batch
 
+    # mb-trpo only: the model losses it trains, each with every seed and hyperparameter, in one program
+    # (the three baselines of section 5 share everything but this, collection and evaluation included)
+    model_loss: tuple[str, ...] = ()
+
     # sweepable numeric hyperparameters
     model_lr: tuple[float, ...] = (1e-3,)
     max_kl: tuple[float, ...] = (0.01,)
@@ -138,8 +144,19 @@ class Config:
         return self.olbo_trpo_iters_per_stage // self.olbo_trpo_steps
 
     @property
+    def model_losses(self) -> tuple[str, ...]:
+        """The loss norm of every run's model, one entry per run group (``mb-trpo``: ``model_loss``)."""
+        return self.model_loss if self.algo == "mb-trpo" else (MODEL_NORM.get(self.algo, "l1"),)
+
+    @property
     def model_norm(self) -> str:
-        return MODEL_NORM.get(self.algo, "l1")
+        """The static loss norm; for an ``mb-trpo`` sweep over several, the first (the runs' own is traced)."""
+        return self.model_losses[0]
+
+    @property
+    def traced_model_loss(self) -> bool:
+        """Several loss norms in one program: the norm is the traced ``HParams.model_loss``."""
+        return len(self.model_losses) > 1
 
     @property
     def imagined_trajectories(self) -> int:
@@ -169,7 +186,7 @@ class Config:
 
     @property
     def sweep_size(self) -> int:
-        return len(self.seeds) * math.prod(len(getattr(self, n)) for n in SWEEPABLE)
+        return len(self.seeds) * len(self.model_losses) * math.prod(len(getattr(self, n)) for n in SWEEPABLE)
 
 
 @struct.dataclass
@@ -187,24 +204,31 @@ class HParams:
     dg_coef: jnp.ndarray
     dg_critic_lr: jnp.ndarray
     dg_tau: jnp.ndarray
+    model_loss: jnp.ndarray  # int32 index into MODEL_LOSSES; read only when Config.traced_model_loss
 
 
 def sweep_runs(config: Config) -> list[dict[str, Any]]:
-    """Every (seed, hyperparameter combination) of the sweep, in run order.
+    """Every (model loss, seed, hyperparameter combination) of the sweep, in run order.
 
-    Each item is ``{"run": r, "seed": s, <sweepable name>: value, ...}``; hyperparameter combinations vary
-    slowest, seeds fastest.
+    Each item is ``{"run": r, "seed": s, <sweepable name>: value, ...}``, plus ``"model_loss"`` for
+    ``mb-trpo``; model losses vary slowest, then hyperparameter combinations, seeds fastest.
     """
     runs = []
-    for combo in itertools.product(*(getattr(config, n) for n in SWEEPABLE)):
-        for seed in config.seeds:
-            runs.append({"run": len(runs), "seed": int(seed), **dict(zip(SWEEPABLE, combo))})
+    for loss in config.model_losses:
+        for combo in itertools.product(*(getattr(config, n) for n in SWEEPABLE)):
+            for seed in config.seeds:
+                run = {"run": len(runs), "seed": int(seed), **dict(zip(SWEEPABLE, combo))}
+                if config.algo == "mb-trpo":
+                    run["model_loss"] = loss
+                runs.append(run)
     return runs
 
 
 def stack_hparams(runs: list[dict[str, Any]]) -> HParams:
-    """``[R]``-stacked :class:`HParams` of :func:`sweep_runs`' items (float32)."""
-    return HParams(**{n: jnp.asarray([r[n] for r in runs], jnp.float32) for n in SWEEPABLE})
+    """``[R]``-stacked :class:`HParams` of :func:`sweep_runs`' items (float32; ``model_loss`` int32)."""
+    losses = [MODEL_LOSSES.index(r.get("model_loss", "l1")) for r in runs]
+    return HParams(**{n: jnp.asarray([r[n] for r in runs], jnp.float32) for n in SWEEPABLE},
+                   model_loss=jnp.asarray(losses, jnp.int32))
 
 
 # --- presets -------------------------------------------------------------------------------------------
@@ -257,10 +281,10 @@ def make_config(env: str, algo: str, preset: str = "paper", **overrides: Any) ->
     if unknown:
         raise ConfigError(f"unknown config field(s): {', '.join(unknown)}")
     values = {**preset_values(preset, env), **{k: v for k, v in overrides.items() if v is not None}}
-    for name in SWEEPABLE:
+    for name in (*SWEEPABLE, "model_loss"):
         if name in values and not isinstance(values[name], (tuple, list)):
             values[name] = (values[name],)
-    for name in ("seeds", "model_hidden", "policy_hidden", "dg_critic_hidden", *SWEEPABLE):
+    for name in ("seeds", "model_hidden", "policy_hidden", "dg_critic_hidden", "model_loss", *SWEEPABLE):
         if name in values:
             values[name] = tuple(values[name])
     config = Config(env=env, algo=algo, preset=preset, **values)
@@ -315,6 +339,13 @@ def validate(config: Config) -> None:
         sizes = getattr(config, name)
         _require(len(sizes) > 0 and all(isinstance(h, int) and h > 0 for h in sizes), name, f"positive layer sizes, got {sizes}")
     _require(config.imagine_member in ("random", "fixed"), "imagine_member", "one of random, fixed")
+    if config.algo == "mb-trpo":
+        _require(len(config.model_loss) > 0, "model_loss", f"mb-trpo needs one or more of {', '.join(MODEL_LOSSES)}")
+        for v in config.model_loss:
+            _require(v in MODEL_LOSSES, "model_loss", f"one of {', '.join(MODEL_LOSSES)}, got {v!r}")
+        _require(len(set(config.model_loss)) == len(config.model_loss), "model_loss", "losses must be distinct")
+    else:
+        _require(not config.model_loss, "model_loss", f"only mb-trpo takes it, not {config.algo}")
     _require(
         config.trpo_batch_size % config.imagine_horizon == 0,
         "trpo_batch_size",

@@ -122,9 +122,13 @@ class FitHParams:
 
     Attributes:
       learning_rate: Adam's step size (E.4.2: 1e-3), scalar.
+      norm_index: ``None`` (the loss is ``DynamicsConfig.norm``) or an int32 scalar indexing :data:`NORMS`:
+        the loss then is a traced choice, so runs with different losses share one program (a sweep over
+        ``mse``, ``l2`` and ``l1`` in one vmap; :func:`error_norm`).
     """
 
     learning_rate: jax.Array | float = 1e-3
+    norm_index: jax.Array | None = None
 
 
 @struct.dataclass
@@ -341,8 +345,14 @@ def _safe_norm(sq_sum: jax.Array) -> jax.Array:
     return jnp.where(pos, jnp.sqrt(jnp.where(pos, sq_sum, 1.0)), 0.0)
 
 
-def error_norm(err: jax.Array, norm: str) -> jax.Array:
-    """``[..., obs_dim] -> [...]``: ``||e||_2^2`` ("mse"), ``||e||_2`` ("l2") or ``||e||_1`` ("l1")."""
+def error_norm(err: jax.Array, norm: str | jax.Array) -> jax.Array:
+    """``[..., obs_dim] -> [...]``: ``||e||_2^2`` ("mse"), ``||e||_2`` ("l2") or ``||e||_1`` ("l1").
+
+    ``norm`` may also be a traced int32 index into :data:`NORMS`: all three are computed (elementwise, cheap
+    beside the network) and the indexed one is selected, with the value and gradient of that norm alone.
+    """
+    if not isinstance(norm, str):
+        return jnp.select([norm == i for i in range(len(NORMS))], [error_norm(err, n) for n in NORMS])
     if norm == "mse":
         return jnp.sum(jnp.square(err), axis=-1)
     if norm == "l2":
@@ -352,7 +362,7 @@ def error_norm(err: jax.Array, norm: str) -> jax.Array:
     raise ValueError(f"norm must be one of {NORMS}, got {norm!r}")
 
 
-def model_loss(params: Params, normaliser: Normaliser, batch: Transition, norm: str) -> jax.Array:
+def model_loss(params: Params, normaliser: Normaliser, batch: Transition, norm: str | jax.Array) -> jax.Array:
     """Per-member prediction loss, the H-step loss of section 4.1 (``H = 1``: the one-step loss).
 
     Starting from ``s_hat_0 = obs[..., 0, :]``, the model's own predictions are fed back in,
@@ -364,7 +374,7 @@ def model_loss(params: Params, normaliser: Normaliser, batch: Transition, norm: 
       batch: leaves ``[E, B, ...]`` (one transition per sample: ``H = 1``) or ``[E, B, H, ...]`` (``H``
         consecutive transitions of one episode per sample). A shared ``[B, ...]`` / ``[B, H, ...]`` batch
         is not accepted: give every member its own (broadcast it if need be).
-      norm: ``"mse"``, ``"l2"`` or ``"l1"``.
+      norm: ``"mse"``, ``"l2"`` or ``"l1"``, or a traced index into :data:`NORMS` (:func:`error_norm`).
     Returns:
       ``[E]``.
     """
@@ -426,15 +436,15 @@ def _gather_windows(data: Transition, start: jax.Array, horizon: int) -> Transit
     return jax.tree_util.tree_map(lambda d: d[idx], data)
 
 
-def _holdout_error(params: Params, normaliser: Normaliser, buf, config: DynamicsConfig) -> jax.Array:
-    """``[E]`` one-step loss (``config.norm``) over the valid held-out slots; NaN when there are none."""
+def _holdout_error(params: Params, normaliser: Normaliser, buf, config: DynamicsConfig, norm) -> jax.Array:
+    """``[E]`` one-step loss (``norm``) over the valid held-out slots; NaN when there are none."""
     idx = np.nonzero(holdout_mask(config, buf.capacity))[0]
     if idx.size == 0:
         return jnp.full((config.ensemble_size,), jnp.nan)
     data = jax.tree_util.tree_map(lambda d: d[idx], buf.data)
     w = (jnp.asarray(idx) < buf.count).astype(jnp.float32)
     pred = predict(params, normaliser, data.obs, data.action)  # [E, n, obs]
-    per = error_norm((pred - data.next_obs) / normaliser.delta_std, config.norm)  # [E, n]
+    per = error_norm((pred - data.next_obs) / normaliser.delta_std, norm)  # [E, n]
     n = w.sum()
     return jnp.where(n > 0, (per * w).sum(-1) / jnp.maximum(n, 1.0), jnp.nan)
 
@@ -485,10 +495,11 @@ def fit(
     num_eligible = jnp.maximum(eligible.sum(), 1)
     orders = _member_orders(key, eligible, config.ensemble_size)  # [E, capacity]
     tx = _optimizer()
-    before = _holdout_error(state.params, normaliser, buf, config)
+    norm = config.norm if hparams.norm_index is None else hparams.norm_index
+    before = _holdout_error(state.params, normaliser, buf, config, norm)
 
     def objective(params, batch):
-        losses = model_loss(params, normaliser, batch, config.norm)
+        losses = model_loss(params, normaliser, batch, norm)
         total = losses.sum() if extra_loss is None else losses.sum() + extra_loss(params, normaliser, batch)
         return total, losses
 
@@ -505,7 +516,7 @@ def fit(
     (params, opt_state), losses = jax.lax.scan(
         step, (state.params, state.opt_state), jnp.arange(num_steps, dtype=jnp.int32)
     )
-    after = _holdout_error(params, normaliser, buf, config)
+    after = _holdout_error(params, normaliser, buf, config, norm)
     train_loss = losses[-max(1, num_steps // 10) :].mean(0)
     metrics = {
         "train_loss": train_loss,

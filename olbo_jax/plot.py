@@ -18,8 +18,8 @@ def curves(
 ) -> dict[str, tuple[np.ndarray, np.ndarray, np.ndarray, int]]:
     """``label -> (env_steps [K], mean [K], std [K], num_seeds)`` of run folders.
 
-    Runs that share algorithm, env and every swept hyperparameter (they differ only in the seed) form one
-    curve, across folders too (the ``process-I`` folders of a multi-host run); a stage enters a curve only
+    Runs that share algorithm (an ``mb-trpo`` run counts as its loss's baseline), env and every swept
+    hyperparameter (they differ only in the seed) form one curve, across folders too (the ``process-I`` folders of a multi-host run); a stage enters a curve only
     when every seed of it has reached that stage. Failed (masked) runs are left out.
     """
     groups: dict[str, dict[int, dict[int, tuple[int, float]]]] = defaultdict(lambda: defaultdict(dict))
@@ -34,7 +34,9 @@ def curves(
             if row.get(metric) is None or row.get("failed"):
                 continue
             hp = ", ".join(f"{n}={row[n]:g}" for n in swept)
-            label = f"{config['algo']} ({config['env']})" + (f" {hp}" if hp else "")
+            # an mb-trpo run with model loss "l2" is the l2-mb-trpo baseline: it gets that curve's label
+            algo = f"{row['model_loss']}-mb-trpo" if "model_loss" in row else config["algo"]
+            label = f"{algo} ({config['env']})" + (f" {hp}" if hp else "")
             groups[label][row["stage"]][row["seed"]] = (row["env_steps"], row[metric])
     out = {}
     for label, stages in groups.items():

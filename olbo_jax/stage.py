@@ -12,7 +12,8 @@
    steps are not counted in ``env_steps``).
 
 The algorithms are configurations of this one stage (``config.algo``): ``mse-``, ``l1-`` and
-``l2-mb-trpo`` differ only in the model loss's norm; ``mf-trpo`` has no model and spends the same real
+``l2-mb-trpo`` differ only in the model loss's norm (``mb-trpo`` trains several of them in one program, the
+norm a traced index per run, ``HParams.model_loss``); ``mf-trpo`` has no model and spends the same real
 sample budget on TRPO steps over real batches (:mod:`olbo_jax.mf_trpo`).
 
 ``olbo`` (section 5) is L1-MB-TRPO for its first ``warmup_stages`` stages (3); from then on phase 3 is the
@@ -270,7 +271,8 @@ def _fit_model(s: _Setup, state: TrainState, hp: HParams) -> tuple[TrainState, M
         return state, {}
     state, key = _split(state)
     model, m = dynamics.fit(
-        state.model, state.buffer, key, dynamics.FitHParams(learning_rate=hp.model_lr),
+        state.model, state.buffer, key,
+        dynamics.FitHParams(learning_rate=hp.model_lr, norm_index=hp.model_loss if s.config.traced_model_loss else None),
         config=s.dyn_config, num_steps=s.fit_steps, extra_loss=_dg_extra_loss(s, state, hp),
     )
     metrics = {

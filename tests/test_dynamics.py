@@ -196,6 +196,21 @@ def test_l2_norm_has_finite_zero_gradient_at_zero_error():
     np.testing.assert_allclose(g, [[0.6, 0.8]], rtol=1e-6)
 
 
+def test_a_traced_norm_index_gives_that_norm_s_value_and_gradient():
+    """The loss as a traced choice (an mb-trpo sweep over norms) against the static norms."""
+    err = jax.random.normal(jax.random.PRNGKey(3), (4, 5)).at[0].set(0.0)  # a zero row: l2's kink
+    for i, norm in enumerate(dynamics.NORMS):
+        static = lambda e, n=norm: dynamics.error_norm(e, n).sum()
+        traced = jax.jit(lambda e, k: dynamics.error_norm(e, k).sum())
+        np.testing.assert_allclose(traced(err, jnp.int32(i)), static(err), rtol=1e-6)
+        g = jax.grad(traced)(err, jnp.int32(i))
+        assert np.all(np.isfinite(g))
+        np.testing.assert_allclose(g, jax.grad(static)(err), rtol=1e-6, atol=1e-7)
+    from olbo_jax.config import MODEL_LOSSES
+
+    assert MODEL_LOSSES == dynamics.NORMS  # the config's run codes index this tuple
+
+
 def test_h_step_loss_with_h1_equals_one_step_loss():
     config = _small()
     tr = _linear_episodes(1, n=2, t=8)

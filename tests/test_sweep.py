@@ -13,9 +13,9 @@ from olbo_jax.sweep import Sweep, devices_for
 from helpers import SMOKE, metrics, olbo, without_times
 
 
-def _train(**overrides):
+def _train(algo="l1-mb-trpo", **overrides):
     """Metrics ``[stage] -> {name: [R]}`` of an in-process smoke sweep on swimmer (L1-MB-TRPO)."""
-    config = cfg.make_config("swimmer", "l1-mb-trpo", "smoke", **overrides)
+    config = cfg.make_config("swimmer", algo, "smoke", **overrides)
     sweep = Sweep(config)
     state, out = sweep.init(), []
     for _ in range(config.stages):
@@ -102,3 +102,27 @@ def test_four_host_devices_give_the_curves_of_one(tmp_path):
         assert mine[0][key] == pytest.approx(alone[0][key], rel=1e-4), key
     others = [r for r in sharded if r["seed"] != 2 and r["stage"] == 0]
     assert all(abs(o["train_return"] - alone[0]["train_return"]) > 1e-3 for o in others)
+
+
+def test_mb_trpo_trains_each_model_loss_as_its_own_baseline_in_one_program():
+    sweep, both = _train("mb-trpo", seeds=(1,), model_loss=("l1", "mse"))
+    assert [(r["model_loss"], r["seed"]) for r in sweep.runs] == [("l1", 1), ("mse", 1)]
+    _, alone = _train(seeds=(1,))  # l1-mb-trpo, seed 1: the first test's program
+    _assert_same_run(both, 0, alone)
+    # the same first data, a different loss: the mse run's model losses are not the l1 run's
+    assert both[0]["train_return"][0] == both[0]["train_return"][1]
+    assert abs(both[0]["model_train_loss"][1] - both[0]["model_train_loss"][0]) > 1e-2 * both[0]["model_train_loss"][0]
+
+
+def test_an_mb_trpo_run_is_plotted_under_its_loss_s_baseline(tmp_path):
+    from olbo_jax import plot
+
+    config = cfg.make_config("swimmer", "mb-trpo", "smoke", seeds=(0, 1), model_loss=("l2", "mse"))
+    (tmp_path / "config.json").write_text(json.dumps({"config": config.to_json(), "sweepable": list(cfg.SWEEPABLE)}))
+    rows = [{**r, "stage": k, "env_steps": 80 * (k + 1), "eval_return": float(r["run"] + k)}
+            for k in range(2) for r in cfg.sweep_runs(config)]
+    (tmp_path / "metrics.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))
+    curves = plot.curves([tmp_path])
+    assert sorted(curves) == ["l2-mb-trpo (swimmer)", "mse-mb-trpo (swimmer)"]
+    x, mean, _, n = curves["mse-mb-trpo (swimmer)"]
+    assert n == 2 and list(x) == [80, 160] and list(mean) == [2.5, 3.5]

@@ -12,7 +12,7 @@ from olbo_jax.config import ALGOS, SWEEPABLE
 
 from helpers import SMOKE, metrics, olbo, without_times
 
-BASELINES = [a for a in ALGOS if a != "olbo"]
+BASELINES = [a for a in ALGOS if a not in ("olbo", "mb-trpo")]
 _RUNS: dict[str, Path] = {}
 
 
@@ -59,6 +59,16 @@ def test_each_algorithm_trains_and_writes_its_files(smoke_run, algo):
     assert sorted(p.name for p in (out / "checkpoints").iterdir()) == ["1", "2"]
 
 
+def test_mb_trpo_trains_several_model_losses_in_one_run(tmp_path):
+    out = tmp_path / "run"
+    proc = olbo("train", *SMOKE, "--algo", "mb-trpo", "--model-loss", "l1", "mse", "--seeds", "0", "--out", str(out))
+    assert proc.returncode == 0, proc.stderr
+    rows = metrics(out)
+    assert [(r["stage"], r["model_loss"], r["seed"]) for r in rows] == [(0, "l1", 0), (0, "mse", 0), (1, "l1", 0), (1, "mse", 0)]
+    assert rows[0]["train_return"] == rows[1]["train_return"]  # one seed: the same first data
+    assert rows[0]["model_train_loss"] != rows[1]["model_train_loss"]
+
+
 def test_model_based_budget_is_the_papers(smoke_run):
     rows = metrics(smoke_run("l1-mb-trpo"))
     assert rows[0]["env_steps"] == 4 * 20  # smoke: 4 episodes of 20 steps a stage
@@ -100,6 +110,9 @@ def test_a_folder_holding_a_run_is_refused_without_resume(smoke_run):
         (("--max-kl", "abc"), "expected a number"),
         (("--discount", "1.5"), "discount: must be in (0, 1)"),
         (("--max-kl", "0"), "max-kl: must be > 0"),
+        (("--algo", "mb-trpo"), "model-loss: mb-trpo needs one or more of mse, l2, l1"),
+        (("--algo", "mb-trpo", "--model-loss", "l1", "huber"), "model-loss: one of mse, l2, l1, got 'huber'"),
+        (("--model-loss", "l2"), "model-loss: only mb-trpo takes it"),
     ],
 )
 def test_bad_input_is_one_line_and_exit_2(tmp_path, args, message):
