@@ -4,8 +4,8 @@
     python -m experiments.figures figure1 --root experiments/runs --budget 540   # continues
     python -m experiments.figures report --root experiments/runs                 # plots, CSV, table
 
-Each job is one ``olbo train`` sweep (the seeds of one method vmapped in one program) in its own folder
-under ``--root``. A call works through the jobs in order, resuming each from its checkpoint, and stops at
+Each job is one ``olbo train`` sweep (the seeds of one method, or of the three MB-TRPO baselines, or of
+Figure 2's two curves, vmapped in one program) in its own folder under ``--root``. A call works through the jobs in order, resuming each from its checkpoint, and stops at
 a stage boundary once ``--budget`` seconds have passed, so a figure is built over runs of at most 10
 minutes on the GPU machine. ``report`` writes ``experiments/results/*.png``, the curves as CSV and
 ``experiments/RESULTS.md``'s table rows.
@@ -23,18 +23,24 @@ from pathlib import Path
 
 import numpy as np
 
-MODEL_BASED = ("olbo", "l1-mb-trpo", "l2-mb-trpo", "mse-mb-trpo")
+MB_LOSSES = ("l1", "l2", "mse")
 # (job name, env, algo, seeds, stages, overrides). Stages reach the paper's x-axis: HalfCheetah 150
 # episodes x 200 steps = 3e4 per stage, to ~7e5 (24 stages); Swimmer 60 x 200 = 1.2e4, to ~1.6e5 (14).
+# The three MB-TRPO baselines are one mb-trpo job (their 15 runs in one program, sharing the latency-bound
+# physics), Figure 2's two curves one dg_coef sweep (0 is L1-MB-TRPO itself).
 FIGURES = {
-    "figure1": [(f"fig1-{env}-{algo}", env, algo, 5, stages, {})
-                for env, stages in (("halfcheetah", 24), ("swimmer", 14)) for algo in (*MODEL_BASED[1:], "olbo", "mf-trpo")],
-    "figure2": [("fig2-noisy-l1", "noisy-halfcheetah", "l1-mb-trpo", 4, 47, {}),
-                ("fig2-noisy-l1-dg", "noisy-halfcheetah", "l1-mb-trpo", 4, 47, {"dg_coef": (1e-3,)})],
+    "figure1": [job for env, stages in (("halfcheetah", 24), ("swimmer", 14)) for job in (
+        (f"fig1-{env}-mb-trpo", env, "mb-trpo", 5, stages, {"model_loss": MB_LOSSES}),
+        (f"fig1-{env}-olbo", env, "olbo", 5, stages, {}),
+        (f"fig1-{env}-mf-trpo", env, "mf-trpo", 5, stages, {}),
+    )],
+    "figure2": [("fig2-noisy-l1-dg", "noisy-halfcheetah", "l1-mb-trpo", 4, 47, {"dg_coef": (0.0, 1e-3)})],
     "horizon1000": [(f"h1000-{algo}", "halfcheetah", algo, 4, 7, {"episode_length": 1000, "episodes_per_stage": 30,
                                                                  "imagine_horizon": 200})
                     for algo in ("l1-mb-trpo", "olbo")],
 }
+# a figure's run folders are those under --root named with its prefix (jobs of earlier layouts too)
+PREFIX = {"figure1": "fig1-", "figure2": "fig2-", "horizon1000": "h1000-"}
 
 
 def run(figure: str, root: Path, budget: float, fraction: float = 1.0) -> int:
@@ -50,13 +56,13 @@ def run(figure: str, root: Path, budget: float, fraction: float = 1.0) -> int:
     for name, env, algo, seeds, stages, overrides in FIGURES[figure]:
         out = root / name
         stages = min(stages, max(1, math.ceil(fraction * stages)))
-        done = len(runlog.read_metrics(out / runlog.METRICS_FILE)) // seeds if out.exists() else 0
+        config = cfg.make_config(env, algo, "paper", seeds=tuple(range(seeds)), stages=stages, **overrides)
+        done = len(runlog.read_metrics(out / runlog.METRICS_FILE)) // config.sweep_size if out.exists() else 0
         if done >= stages:
             continue
         if time.monotonic() > deadline:
             print(f"experiments: budget spent before {name}", file=sys.stderr)
             return 130
-        config = cfg.make_config(env, algo, "paper", seeds=tuple(range(seeds)), stages=stages, **overrides)
         status = train.train(config, out, resume=runlog.holds_run(out), progress=sys.stderr.isatty(), deadline=deadline)
         if status != 0:
             return status
@@ -67,8 +73,9 @@ def run(figure: str, root: Path, budget: float, fraction: float = 1.0) -> int:
 REACH = {"halfcheetah": 300.0, "swimmer": 30.0, "noisy-halfcheetah": 200.0}
 
 
-def job_summary(run_dir: Path) -> dict:
-    """Final and best mean return (+- std over seeds), steps and wall seconds to reach :data:`REACH`.
+def job_summaries(run_dir: Path) -> list[dict]:
+    """Per curve of a job: final and best mean return (+- std over seeds), steps and wall seconds to reach
+    :data:`REACH`.
 
     ``wall_s`` sums the stages' wall times of one run (every run of a job shares one program), the first
     stage's compile included.
@@ -77,30 +84,36 @@ def job_summary(run_dir: Path) -> dict:
 
     meta = json.loads((run_dir / runlog.CONFIG_FILE).read_text())
     env = meta["config"]["env"]
-    (label, (x, mean, std, n)), = plot.curves([run_dir]).items()
     rows = runlog.read_metrics(run_dir / runlog.METRICS_FILE)
     first = min(r["run"] for r in rows)
     walls = np.cumsum([r["time_stage"] for r in sorted(rows, key=lambda r: r["stage"]) if r["run"] == first])
     reach = REACH.get(env, float("inf"))
-    hit = np.flatnonzero(mean >= reach)
-    best = int(np.argmax(mean)) if len(mean) else None
-    return {
-        "job": run_dir.name, "env": env, "algo": meta["config"]["algo"], "label": label, "seeds": n,
-        "card": meta.get("device_kind", meta.get("devices", ["?"])[0]),
-        "env_steps": int(x[-1]) if len(x) else 0, "stages": len(x),
-        "final": (float(mean[-1]), float(std[-1])) if len(x) else None,
-        "best": (float(mean[best]), float(std[best]), int(x[best])) if best is not None else None,
-        "reach": reach, "steps_to_reach": int(x[hit[0]]) if len(hit) else None,
-        "wall_to_reach_s": float(walls[hit[0]]) if len(hit) else None,
-        "wall_s": float(walls[len(x) - 1]) if len(x) else 0.0,
-    }
+    out = []
+    for label, (x, mean, std, n) in plot.curves([run_dir]).items():
+        if not len(x):
+            continue
+        hit = np.flatnonzero(mean >= reach)
+        best = int(np.argmax(mean))
+        out.append({
+            "job": run_dir.name, "env": env, "algo": label.split(" (")[0], "label": label, "seeds": n,
+            "card": meta.get("device_kind", meta.get("devices", ["?"])[0]),
+            "env_steps": int(x[-1]), "stages": len(x),
+            "final": (float(mean[-1]), float(std[-1])),
+            "best": (float(mean[best]), float(std[best]), int(x[best])),
+            "reach": reach, "steps_to_reach": int(x[hit[0]]) if len(hit) else None,
+            "wall_to_reach_s": float(walls[hit[0]]) if len(hit) else None,
+            "wall_s": float(walls[len(x) - 1]),
+        })
+    return out
 
 
 def _row(j: dict) -> str:
-    pm = lambda v: f"{v[0]:.1f} +- {v[1]:.1f}" if v else "-"
+    def pm(v):
+        return f"{v[0]:.1f} +- {v[1]:.1f}" if v else "-"
+
     reach = f"{j['steps_to_reach']:,} ({j['wall_to_reach_s']:.0f} s)" if j["steps_to_reach"] is not None else "not reached"
     best = f"{pm(j['best'])} at {j['best'][2]:,}" if j["best"] else "-"
-    return (f"| {j['env']} | {j['algo']} | {j['seeds']} | {j['env_steps']:,} | {pm(j['final'])} | {best} | "
+    return (f"| {j['env']} | {j['label'].split(' (')[0]}{j['label'].split(')', 1)[1]} | {j['seeds']} | {j['env_steps']:,} | {pm(j['final'])} | {best} | "
             f"{j['reach']:g}: {reach} | {j['wall_s']:.0f} | {j['card']} |")
 
 
@@ -112,9 +125,9 @@ def report(root: Path, results: Path) -> list[dict]:
     table = ["| env | algo | seeds | env steps | final return | best return (at steps) | steps to reach (wall) | wall s | card |",
              "|---|---|---|---|---|---|---|---|---|"]
     summaries = []
-    for figure, jobs in FIGURES.items():
-        dirs = [root / j[0] for j in jobs if (root / j[0] / "metrics.jsonl").exists()]
-        dirs = [d for d in dirs if plot.curves([d]) and len(next(iter(plot.curves([d]).values()))[0])]
+    for figure, prefix in PREFIX.items():
+        dirs = sorted(d for d in root.glob(f"{prefix}*") if (d / "metrics.jsonl").exists())
+        dirs = [d for d in dirs if any(len(c[0]) for c in plot.curves([d]).values())]
         if not dirs:
             continue
         by_env: dict[str, list[Path]] = {}
@@ -124,14 +137,15 @@ def report(root: Path, results: Path) -> list[dict]:
             plot.plot_runs(env_dirs, output=results / f"{figure}-{env}.png")
         with open(results / f"{figure}.csv", "w", newline="") as f:
             w = csv.writer(f)
-            w.writerow(["job", "env_steps", "mean_eval_return", "std_eval_return", "seeds"])
+            w.writerow(["job", "curve", "env_steps", "mean_eval_return", "std_eval_return", "seeds"])
             for d in dirs:
                 for label, (x, mean, std, n) in plot.curves([d]).items():
                     for xi, mi, si in zip(x, mean, std):
-                        w.writerow([d.name, int(xi), f"{mi:.4f}", f"{si:.4f}", n])
+                        w.writerow([d.name, label, int(xi), f"{mi:.4f}", f"{si:.4f}", n])
         for d in dirs:
-            summaries.append(dict(job_summary(d), figure=figure))
-            table.append(_row(summaries[-1]))
+            for summary in job_summaries(d):
+                summaries.append(dict(summary, figure=figure))
+                table.append(_row(summaries[-1]))
     (results / "table.md").write_text("\n".join(table) + "\n")
     (results / "summary.json").write_text(json.dumps(summaries, indent=1) + "\n")
     print("\n".join(table))
