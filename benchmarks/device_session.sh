@@ -3,6 +3,7 @@
 # machine, then run what the arguments name, each under its own time limit, logs and results into $OUT.
 #
 #   bash benchmarks/device_session.sh suite SECONDS SECTIONS             # the throughput suite, e.g. 1,5,6
+#                                                                        # (SUITE_FLAGS=--profile: profiles too)
 #   bash benchmarks/device_session.sh figure FIGURE FRACTION SECONDS     # experiments.figures, resumable
 #
 # The suite's rows collect in /tmp/suite/throughput.jsonl, so a later call on the still-warm machine
@@ -18,7 +19,7 @@ OUT=${OUT:-/tmp/out}; mkdir -p "$OUT" /tmp/olbo-runs
 { date -u; python3 --version; nvidia-smi -L; python3 -c "import jax, mujoco; print('jax', jax.__version__, jax.devices(), 'mujoco', mujoco.__version__)"; } 2>&1 | tee -a "$OUT/machine.txt"
 while [ $# -gt 0 ]; do
   case "$1" in
-    suite) timeout --foreground -k 20 -s INT "$2" python3 -m benchmarks.throughput --out /tmp/suite --resume --budget $(( $2 - 60 )) --sections ${3//,/ } 2>&1 | tail -c 20000 > "$OUT/suite.log"
+    suite) timeout --foreground -k 20 -s INT "$2" python3 -m benchmarks.throughput --out /tmp/suite --resume --budget $(( $2 - 60 )) --sections ${3//,/ } ${SUITE_FLAGS:-} 2>&1 | tail -c 20000 > "$OUT/suite.log"
            cp /tmp/suite/throughput.jsonl "$OUT/"; shift 3 ;;
     figure) timeout --foreground -k 40 -s TERM "$4" python3 -m experiments.figures "$2" --root /tmp/olbo-runs --fraction "$3" --budget $(( $4 - 70 )) 2>&1 | tail -c 20000 >> "$OUT/figures.log"; shift 4 ;;
     *) echo "device_session: unknown command $1" >&2; exit 2 ;;

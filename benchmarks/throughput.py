@@ -13,7 +13,9 @@ let it finish):
 5. the wall time of a paper-preset stage, per algorithm and env, each phase, against the raw-MJX time of
    the same real episodes (150 exploration + 10 evaluation episodes of 200 steps for HalfCheetah);
 6. sweep scaling: the stage time of 8, 32 and 128 vmapped seeds against one;
-7. the compile time of the stage (first stage minus a steady one).
+7. the compile time of the stage (first stage minus a steady one);
+8. with ``--profile``, one more stage of each single-seed timing under ``jax.profiler``, by phase: device
+   ops, their summed time against the wall time, the costliest ops (:mod:`benchmarks.stage_profile`).
 
 Each section's rows go to ``DIR/throughput.jsonl`` as they finish; the summary table prints last.
 """
@@ -31,7 +33,7 @@ from pathlib import Path
 
 import jax
 
-from benchmarks import dynamics_throughput, rollout_throughput, trpo_throughput
+from benchmarks import dynamics_throughput, rollout_throughput, stage_profile, trpo_throughput
 
 
 class _Clock:
@@ -62,8 +64,9 @@ def _raw_episodes_time(env_name: str, batches: list[int], steps: int, repeats: i
     return total
 
 
-def stage_timing(env: str, algo: str, seeds: int, preset: str, **overrides) -> dict:
-    """First (compile + run) and steady stage times of ``seeds`` vmapped runs, per phase."""
+def stage_timing(env: str, algo: str, seeds: int, preset: str, profile: bool = False, **overrides) -> dict:
+    """First (compile + run) and steady stage times of ``seeds`` vmapped runs, per phase; with ``profile``
+    a third stage runs phase by phase under ``jax.profiler`` (:mod:`benchmarks.stage_profile`)."""
     from olbo_jax import config as cfg
     from olbo_jax.sweep import Sweep
 
@@ -75,11 +78,14 @@ def stage_timing(env: str, algo: str, seeds: int, preset: str, **overrides) -> d
     # one steady stage: every stage does the same work (fixed fit and TRPO step counts), so the first
     # stage's excess over it is the compile time (section 7)
     state, metrics, phases = sweep.run_stage(state)
-    return {
+    row = {
         "env": env, "algo": algo, "seeds": seeds, "preset": preset,
         "first_stage_s": first["time_stage"], "compile_s": first["time_stage"] - phases["time_stage"],
         **phases, "eval_return": float(metrics["eval_return"].mean()),
     }
+    if profile:
+        row["profile"] = stage_profile.profile_sweep(sweep, state)[1]
+    return row
 
 
 def main(argv=None) -> list[dict]:
@@ -88,6 +94,8 @@ def main(argv=None) -> list[dict]:
     p.add_argument("--budget", type=float, default=540.0, help="seconds for the whole suite")
     p.add_argument("--small", action="store_true", help="CPU sizes everywhere (smoke preset stages)")
     p.add_argument("--sections", nargs="+", type=int, default=[1, 2, 4, 5, 6])
+    p.add_argument("--profile", action="store_true",
+                   help="one more stage of each single-seed stage timing under jax.profiler, summarised by phase")
     p.add_argument("--resume", action="store_true",
                    help="skip the sections that DIR/throughput.jsonl already holds (a run cut off by its time limit)")
     args = p.parse_args(argv)
@@ -131,7 +139,8 @@ def main(argv=None) -> list[dict]:
             name = f"{'6 sweep' if seeds > 1 else '5 stage'} {algo} {env} x{seeds}"
             # OLBO: joint stages from the start (warmup_stages 0), so both timed stages are joint ones
             extra = {"warmup_stages": 0} if algo == "olbo" else {}
-            plan.append((name, need, lambda: [stage_timing(env, algo, seeds, preset, **extra)]))
+            prof = args.profile and seeds == 1
+            plan.append((name, need, lambda: [stage_timing(env, algo, seeds, preset, prof, **extra)]))
 
     # stage timings first: sections 2-4 have earlier GPU rows in RESULTS.md, these do not
     stage_section("halfcheetah", "l1-mb-trpo", 1, 80)
@@ -184,6 +193,10 @@ def summary(rows: list[dict]) -> str:
                 f"{r.get('time_model', 0):.2f} | {r.get('time_policy', 0):.2f} | {r.get('time_eval', 0):.2f} | "
                 f"{r['compile_s']:.0f} | {r['eval_return']:.1f} |"
             )
+    for r in stages:
+        if r.get("profile"):
+            lines += ["", f"profile of one {r['algo']} {r['env']} stage (jax.profiler, {head['device']}):",
+                      stage_profile.table(r["profile"])]
     raw = [r for r in rows if "raw_mjx_s" in r]
     if raw:
         lines.append(f"\nraw MJX time of the HalfCheetah stage's real episodes: {raw[0]['raw_mjx_s']:.2f} s")

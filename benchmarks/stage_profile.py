@@ -1,0 +1,122 @@
+"""Where a stage's time goes: a ``jax.profiler`` trace of each phase, summarised from its XSpace.
+
+    python -m benchmarks.stage_profile --env halfcheetah --algo l1-mb-trpo --out DIR     # one GPU
+    python -m benchmarks.stage_profile --small --out DIR                                 # a CPU-sized run
+
+The stage compiles and runs once untraced, then each phase runs again under ``jax.profiler.trace``; the
+trace (``*.xplane.pb``) is read back with ``jax.profiler.ProfileData`` and reduced, per phase, to the
+numbers that tell a latency-bound program from a compute-bound one: the phase's wall time, how many
+device ops (kernels) ran and their summed time (``busy``: the rest of the wall time is launch latency and
+idle gaps), and the ops that took the most time, by HLO op name. Rows go to ``DIR/profile.jsonl``; the
+suite (``benchmarks.throughput --profile``) calls :func:`profile_sweep` on the stages it times.
+"""
+
+from __future__ import annotations
+
+import argparse
+import glob
+import json
+import tempfile
+import time
+from collections import defaultdict
+from pathlib import Path
+
+import jax
+
+
+_CPU_CONTAINERS = ("while", "call", "conditional")
+
+
+def summarize(xspace: str, *, top: int = 8) -> dict:
+    """Device ops of one trace: ``{"ops", "busy_s", "top": [{"op", "ms", "count"}]}``.
+
+    On a GPU the ops are the kernels on the ``/device:GPU:*`` planes; on the CPU (no device plane), the
+    XLA thunks on the host plane (events that carry an ``hlo_op`` stat), less the loops and calls that
+    contain others.
+    """
+    from jax.profiler import ProfileData
+
+    data = ProfileData.from_file(xspace)
+    planes = [p for p in data.planes if p.name.startswith("/device:")]
+    on_device = bool(planes)
+    planes = planes or [p for p in data.planes if p.name == "/host:CPU"]
+    total: dict[str, float] = defaultdict(float)
+    count: dict[str, int] = defaultdict(int)
+    for plane in planes:
+        for line in plane.lines:
+            for event in line.events:
+                stats = dict(event.stats)
+                # the CPU's control-flow thunks contain the ops they run: count only the leaves
+                if not on_device and ("hlo_op" not in stats or str(stats["hlo_op"]).startswith(_CPU_CONTAINERS)):
+                    continue
+                if on_device and event.duration_ns <= 0:
+                    continue
+                name = str(stats.get("hlo_op", event.name))
+                total[name] += event.duration_ns * 1e-9
+                count[name] += 1
+    ranked = sorted(total, key=total.get, reverse=True)[:top]
+    return {
+        "ops": int(sum(count.values())), "busy_s": float(sum(total.values())),
+        "top": [{"op": n, "ms": round(total[n] * 1e3, 3), "count": count[n]} for n in ranked],
+    }
+
+
+def profile_sweep(sweep, state, *, top: int = 8) -> tuple[object, list[dict]]:
+    """Runs each phase of one stage of ``sweep`` under the profiler; ``(state, one row per phase)``.
+
+    The phases must be compiled already (run a stage first), or the trace times the compiler.
+    """
+    from olbo_jax.sweep import _wait
+
+    rows = []
+    stage = jax.device_get(state.stage[0])
+    for i, (name, phase) in enumerate(zip(sweep.stage.phase_names, sweep._phases)):
+        with tempfile.TemporaryDirectory() as trace_dir:
+            with jax.profiler.trace(trace_dir):
+                t0 = time.perf_counter()
+                state, _ = phase(state, sweep.hparams, stage) if i == 2 else phase(state, sweep.hparams)
+                _wait(state)
+                wall = time.perf_counter() - t0
+            (path,) = glob.glob(f"{trace_dir}/**/*.xplane.pb", recursive=True)
+            summary = summarize(path, top=top)
+        rows.append({"phase": name, "wall_s": wall, **summary,
+                     "busy_fraction": summary["busy_s"] / wall if wall > 0 else float("nan")})
+    return state, rows
+
+
+def main(argv=None) -> list[dict]:
+    from olbo_jax import config as cfg
+    from olbo_jax.sweep import Sweep
+
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--out", type=Path, required=True)
+    p.add_argument("--env", default="halfcheetah")
+    p.add_argument("--algo", default="l1-mb-trpo")
+    p.add_argument("--seeds", type=int, default=1)
+    p.add_argument("--small", action="store_true", help="the smoke preset (CPU sizes)")
+    args = p.parse_args(argv)
+    overrides = {"warmup_stages": 0} if args.algo == "olbo" else {}
+    config = cfg.make_config(args.env, args.algo, "smoke" if args.small else "paper",
+                             seeds=tuple(range(args.seeds)), stages=2, **overrides)
+    sweep = Sweep(config)
+    state, _, _ = sweep.run_stage(sweep.init())  # compiles every phase
+    _, rows = profile_sweep(sweep, state)
+    args.out.mkdir(parents=True, exist_ok=True)
+    device = jax.devices()[0].device_kind
+    with open(args.out / "profile.jsonl", "a") as f:
+        for r in rows:
+            f.write(json.dumps({"env": args.env, "algo": args.algo, "seeds": args.seeds, "device": device, **r}) + "\n")
+    print(table(rows))
+    return rows
+
+
+def table(rows: list[dict]) -> str:
+    lines = ["| phase | wall s | device ops | busy s | busy / wall | top ops (ms) |", "|---|---|---|---|---|---|"]
+    for r in rows:
+        tops = ", ".join(f"{t['op']} {t['ms']:.1f}" for t in r["top"][:4])
+        lines.append(f"| {r['phase']} | {r['wall_s']:.3f} | {r['ops']:,} | {r['busy_s']:.3f} | {r['busy_fraction']:.2f} | {tops} |")
+    return "\n".join(lines)
+
+
+if __name__ == "__main__":
+    main()
