@@ -25,6 +25,7 @@ import jax
 
 
 _CPU_CONTAINERS = ("while", "call", "conditional")
+_DERIVED = ("XLA Modules", "XLA Ops", "Steps", "Framework Ops", "Framework Name Scope", "Source code", "Launch Stats")
 
 
 def summarize(xspace: str, *, top: int = 8) -> dict:
@@ -43,7 +44,10 @@ def summarize(xspace: str, *, top: int = 8) -> dict:
     total: dict[str, float] = defaultdict(float)
     count: dict[str, int] = defaultdict(int)
     for plane in planes:
-        for line in plane.lines:
+        lines = list(plane.lines)
+        if on_device:  # kernels live on the stream lines; derived lines (XLA Ops, XLA Modules) repeat them
+            lines = [ln for ln in lines if ln.name.startswith("Stream")] or [ln for ln in lines if ln.name not in _DERIVED]
+        for line in lines:
             for event in line.events:
                 stats = dict(event.stats)
                 # the CPU's control-flow thunks contain the ops they run: count only the leaves
