@@ -70,22 +70,25 @@ def profile_sweep(sweep, state, *, top: int = 8) -> tuple[object, list[dict]]:
 
     The phases must be compiled already (run a stage first), or the trace times the compiler.
     """
-    from olbo_jax.sweep import _wait
-
     rows = []
     stage = jax.device_get(state.stage[0])
-    for i, (name, phase) in enumerate(zip(sweep.stage.phase_names, sweep._phases)):
+    for name in sweep.stage.phase_names:
         with tempfile.TemporaryDirectory() as trace_dir:
             with jax.profiler.trace(trace_dir):
                 t0 = time.perf_counter()
-                state, _ = phase(state, sweep.hparams, stage) if i == 2 else phase(state, sweep.hparams)
-                _wait(state)
+                state, _ = sweep.run_phase(name, state, stage)
                 wall = time.perf_counter() - t0
             (path,) = glob.glob(f"{trace_dir}/**/*.xplane.pb", recursive=True)
             summary = summarize(path, top=top)
         rows.append({"phase": name, "wall_s": wall, **summary,
                      "busy_fraction": summary["busy_s"] / wall if wall > 0 else float("nan")})
     return state, rows
+
+
+def timing_overrides(algo: str) -> dict:
+    """Config overrides of a timed stage: OLBO joint from the start (``warmup_stages`` 0), so a steady
+    stage is a joint one."""
+    return {"warmup_stages": 0} if algo == "olbo" else {}
 
 
 def main(argv=None) -> list[dict]:
@@ -99,9 +102,8 @@ def main(argv=None) -> list[dict]:
     p.add_argument("--seeds", type=int, default=1)
     p.add_argument("--small", action="store_true", help="the smoke preset (CPU sizes)")
     args = p.parse_args(argv)
-    overrides = {"warmup_stages": 0} if args.algo == "olbo" else {}
     config = cfg.make_config(args.env, args.algo, "smoke" if args.small else "paper",
-                             seeds=tuple(range(args.seeds)), stages=2, **overrides)
+                             seeds=tuple(range(args.seeds)), stages=2, **timing_overrides(args.algo))
     sweep = Sweep(config)
     state, _, _ = sweep.run_stage(sweep.init())  # compiles every phase
     _, rows = profile_sweep(sweep, state)

@@ -137,8 +137,7 @@ def main(argv=None) -> list[dict]:
     def stage_section(env: str, algo: str, seeds: int, need: float):
         if 5 in args.sections or (seeds > 1 and 6 in args.sections):
             name = f"{'6 sweep' if seeds > 1 else '5 stage'} {algo} {env} x{seeds}"
-            # OLBO: joint stages from the start (warmup_stages 0), so both timed stages are joint ones
-            extra = {"warmup_stages": 0} if algo == "olbo" else {}
+            extra = stage_profile.timing_overrides(algo)  # OLBO: both timed stages are joint ones
             prof = args.profile and seeds == 1
             plan.append((name, need, lambda: [stage_timing(env, algo, seeds, preset, prof, **extra)]))
 

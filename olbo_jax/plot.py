@@ -19,8 +19,9 @@ def curves(
     """``label -> (env_steps [K], mean [K], std [K], num_seeds)`` of run folders.
 
     Runs that share algorithm (an ``mb-trpo`` run counts as its loss's baseline), env and every swept
-    hyperparameter (they differ only in the seed) form one curve, across folders too (the ``process-I`` folders of a multi-host run); a stage enters a curve only
-    when every seed of it has reached that stage. Failed (masked) runs are left out.
+    hyperparameter (they differ only in the seed) form one curve, across folders too (the ``process-I``
+    folders of a multi-host run); a stage enters a curve only when every seed of it has reached that
+    stage. Failed (masked) runs are left out.
     """
     groups: dict[str, dict[int, dict[int, tuple[int, float]]]] = defaultdict(lambda: defaultdict(dict))
     for run_dir in map(Path, run_dirs):

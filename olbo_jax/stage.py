@@ -57,7 +57,9 @@ from olbo_jax import trpo as trpo_lib
 from olbo_jax.config import Config, HParams
 
 Metrics = dict[str, jax.Array]
-Phase = Callable[["TrainState", HParams], tuple["TrainState", Metrics]]
+# phase(state, hparams, stage=None) -> (state, metrics); ``stage`` is the optional unbatched stage counter
+# that only phase 3 reads (:func:`_improve_policy`), so that every phase and the step run alike
+Phase = Callable[..., tuple["TrainState", Metrics]]
 
 
 @struct.dataclass
@@ -90,9 +92,9 @@ class Stage(NamedTuple):
     init: Callable[[jax.Array], TrainState]  # key -> state
     collect: Phase
     fit_model: Phase
-    improve_policy: Phase  # also takes an optional unbatched stage counter (see _improve_policy)
+    improve_policy: Phase  # the one phase that reads the optional stage counter (see _improve_policy)
     evaluate: Phase
-    step: Phase  # the four in order: one program for the whole stage (same optional counter)
+    step: Phase  # the four in order: one program for the whole stage
     phase_names: tuple[str, ...]
 
 
@@ -506,12 +508,22 @@ def _evaluate(s: _Setup, state: TrainState, hp: HParams) -> tuple[TrainState, Me
 def _step(
     phases: tuple[Phase, ...], state: TrainState, hp: HParams, stage: jax.Array | None = None
 ) -> tuple[TrainState, Metrics]:
-    """The four phases in order; ``stage`` goes to phase 3 (see :func:`_improve_policy`)."""
+    """The four phases in order, each given ``stage`` (only phase 3 reads it, :func:`_improve_policy`)."""
     metrics: Metrics = {}
-    for i, phase in enumerate(phases):
-        state, m = phase(state, hp, stage) if i == 2 else phase(state, hp)
+    for phase in phases:
+        state, m = phase(state, hp, stage)
         metrics.update(m)
     return state, metrics
+
+
+def _ignoring_stage(phase: Callable[[TrainState, HParams], tuple[TrainState, Metrics]]) -> Phase:
+    """``phase`` with the optional stage counter of :data:`Phase`, which it does not read."""
+
+    def run(state: TrainState, hp: HParams, stage: jax.Array | None = None) -> tuple[TrainState, Metrics]:
+        del stage
+        return phase(state, hp)
+
+    return run
 
 
 def make_stage(config: Config, env) -> Stage:
@@ -530,7 +542,8 @@ def make_stage(config: Config, env) -> Stage:
             else 0
         ),
     )
-    phases = tuple(functools.partial(f, setup) for f in (_collect, _fit_model, _improve_policy, _evaluate))
+    collect, fit_model, evaluate = (_ignoring_stage(functools.partial(f, setup)) for f in (_collect, _fit_model, _evaluate))
+    phases = (collect, fit_model, functools.partial(_improve_policy, setup), evaluate)
     return Stage(
         functools.partial(_init, setup), *phases, functools.partial(_step, phases),
         phase_names=("collect", "model", "policy", "eval"),

@@ -89,18 +89,15 @@ class Sweep:
         donate = (0,) if self.devices[0].platform != "cpu" else ()
         s, rep = self.sharding, NamedSharding(self.mesh, PartitionSpec())
         self._init = jax.jit(jax.vmap(self.stage.init), out_shardings=s)
-        self._phases = [
-            jax.jit(jax.vmap(p), in_shardings=(s, s), out_shardings=(s, s), donate_argnums=donate)
-            for p in (self.stage.collect, self.stage.fit_model)
-        ]
-        # phase 3 and the fused step take the stage counter unbatched: every run of a sweep is at the same
-        # stage, so OLBO's warm-up/joint ``lax.cond`` stays a branch under vmap (stage.py, _improve_policy)
-        self._phases.append(jax.jit(jax.vmap(self.stage.improve_policy, in_axes=(0, 0, None)),
-                                    in_shardings=(s, s, rep), out_shardings=(s, s), donate_argnums=donate))
-        self._phases.append(jax.jit(jax.vmap(self.stage.evaluate), in_shardings=(s, s), out_shardings=(s, s),
-                                    donate_argnums=donate))
-        self._step = jax.jit(jax.vmap(self.stage.step, in_axes=(0, 0, None)), in_shardings=(s, s, rep),
-                             out_shardings=(s, s), donate_argnums=donate)
+        # every phase and the fused step take the stage counter unbatched (in_axes None): every run of a
+        # sweep is at the same stage, so OLBO's warm-up/joint ``lax.cond`` stays a branch under vmap
+        # (stage.py, _improve_policy); the other phases ignore it
+        st = self.stage
+        self._programs = {
+            name: jax.jit(jax.vmap(p, in_axes=(0, 0, None)), in_shardings=(s, s, rep), out_shardings=(s, s),
+                          donate_argnums=donate)
+            for name, p in zip((*st.phase_names, "step"), (st.collect, st.fit_model, st.improve_policy, st.evaluate, st.step))
+        }
 
     @property
     def num_runs(self) -> int:
@@ -121,6 +118,15 @@ class Sweep:
             lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=self.sharding), shapes
         )
 
+    def run_phase(self, name: str, state: TrainState, stage) -> tuple[TrainState, dict[str, jax.Array]]:
+        """Phase ``name`` (one of ``stage.phase_names``, or ``"step"``: all four) for every run, waited for.
+
+        ``stage`` is the runs' shared stage counter (``state.stage[0]``); metrics stay on the device.
+        """
+        state, metrics = self._programs[name](state, self.hparams, stage)
+        _wait(state)
+        return state, metrics
+
     def run_stage(self, state: TrainState, *, fused: bool = False) -> tuple[TrainState, dict[str, np.ndarray], dict[str, float]]:
         """One stage for every run: ``(state, metrics [R] on the host, wall seconds per phase)``.
 
@@ -133,15 +139,11 @@ class Sweep:
         t_stage = time.perf_counter()
         # the shared stage counter (runs start and stop together); one scalar read, before any work
         stage = jax.device_get(state.stage[0])
-        if fused:
-            state, metrics = self._step(state, self.hparams, stage)
-            _wait(state)
-        else:
-            for i, (name, phase) in enumerate(zip(self.stage.phase_names, self._phases)):
-                t0 = time.perf_counter()
-                state, m = phase(state, self.hparams, stage) if i == 2 else phase(state, self.hparams)
-                _wait(state)
+        for name in ("step",) if fused else self.stage.phase_names:
+            t0 = time.perf_counter()
+            state, m = self.run_phase(name, state, stage)
+            if not fused:
                 times[f"time_{name}"] = time.perf_counter() - t0
-                metrics.update(m)
+            metrics.update(m)
         times["time_stage"] = time.perf_counter() - t_stage
         return state, jax.device_get(metrics), times

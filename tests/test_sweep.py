@@ -67,7 +67,7 @@ def test_a_stage_compiles_once():
     state = sweep.init()
     for _ in range(2):
         state, _, _ = sweep.run_stage(state)
-    assert all(p._cache_size() == 1 for p in sweep._phases)
+    assert all(sweep._programs[name]._cache_size() == 1 for name in sweep.stage.phase_names)
 
 
 def test_devices_used_divide_the_sweep():
