@@ -27,6 +27,7 @@ import contextlib
 import io
 import json
 import platform
+import re
 import sys
 import time
 from pathlib import Path
@@ -96,6 +97,8 @@ def main(argv=None) -> list[dict]:
     p.add_argument("--sections", nargs="+", type=int, default=[1, 2, 4, 5, 6])
     p.add_argument("--profile", action="store_true",
                    help="one more stage of each single-seed stage timing under jax.profiler, summarised by phase")
+    p.add_argument("--only", type=re.compile, metavar="REGEX",
+                   help="of the chosen sections, only the rows whose name matches (re.search), e.g. 'raw|x128|olbo'")
     p.add_argument("--resume", action="store_true",
                    help="skip the sections that DIR/throughput.jsonl already holds (a run cut off by its time limit)")
     args = p.parse_args(argv)
@@ -141,22 +144,22 @@ def main(argv=None) -> list[dict]:
             prof = args.profile and seeds == 1
             plan.append((name, need, lambda: [stage_timing(env, algo, seeds, preset, prof, **extra)]))
 
-    # stage timings first: sections 2-4 have earlier GPU rows in RESULTS.md, these do not
+    # stage timings first: sections 2-4 have earlier GPU rows in RESULTS.md, these do not; the sweep
+    # rows right after the one-seed row they are compared with
     stage_section("halfcheetah", "l1-mb-trpo", 1, 80)
-    stage_section("halfcheetah", "olbo", 1, 120)
     if 6 in args.sections:
+        stage_section("halfcheetah", "l1-mb-trpo", 8, 80)
         stage_section("halfcheetah", "l1-mb-trpo", 32, 120)
+        stage_section("halfcheetah", "l1-mb-trpo", 128, 200)
+    stage_section("halfcheetah", "olbo", 1, 120)
     stage_section("halfcheetah", "mf-trpo", 1, 120)
     if 2 in args.sections:
         plan.append(("2-3 dynamics", 90, lambda: _quiet(dynamics_throughput.main, small)[0]))
     if 4 in args.sections:
         plan.append(("4 trpo", 60, lambda: _quiet(trpo_throughput.main, small or ["--parallel", "1", "32"])[0]))
     stage_section("swimmer", "l1-mb-trpo", 1, 80)
-    if 6 in args.sections:
-        stage_section("halfcheetah", "l1-mb-trpo", 8, 80)
-        stage_section("halfcheetah", "l1-mb-trpo", 128, 200)
     for name, need, fn in plan:
-        if name in done:
+        if name in done or (args.only and not args.only.search(name)):
             continue
         if clock.left() < need:
             record(name, [{"skipped": f"{clock.left():.0f} s left, about {need} s needed"}])

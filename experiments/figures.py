@@ -43,8 +43,9 @@ FIGURES = {
 PREFIX = {"figure1": "fig1-", "figure2": "fig2-", "horizon1000": "h1000-"}
 
 
-def run(figure: str, root: Path, budget: float, fraction: float = 1.0) -> int:
-    """Trains ``figure``'s jobs in order, each to ``ceil(fraction * stages)`` stages, until ``budget`` s.
+def run(figure: str, root: Path, budget: float, fraction: float = 1.0, jobs: tuple[str, ...] = ()) -> int:
+    """Trains ``figure``'s jobs (those named in ``jobs``, or all) in order, each to
+    ``ceil(fraction * stages)`` stages, until ``budget`` s.
 
     A ``fraction`` below 1 takes every job part of the way first (breadth first over calls: 0.25, then
     0.5, ... then 1), so that a figure cut short by the device budget still has every method on it.
@@ -54,6 +55,8 @@ def run(figure: str, root: Path, budget: float, fraction: float = 1.0) -> int:
 
     deadline = time.monotonic() + budget
     for name, env, algo, seeds, stages, overrides in FIGURES[figure]:
+        if jobs and name not in jobs:
+            continue
         out = root / name
         stages = min(stages, max(1, math.ceil(fraction * stages)))
         config = cfg.make_config(env, algo, "paper", seeds=tuple(range(seeds)), stages=stages, **overrides)
@@ -159,11 +162,15 @@ def main(argv=None) -> int:
     p.add_argument("--results", type=Path, default=Path("experiments/results"))
     p.add_argument("--budget", type=float, default=540.0, help="seconds; stops at a stage boundary after it")
     p.add_argument("--fraction", type=float, default=1.0, help="train each job to this part of its stages")
+    p.add_argument("--jobs", nargs="+", default=(), metavar="NAME", help="only these jobs of the figure")
     args = p.parse_args(argv)
     if args.what == "report":
         report(args.root, args.results)
         return 0
-    return run(args.what, args.root, args.budget, args.fraction)
+    names = {job[0] for job in FIGURES[args.what]}
+    if unknown := sorted(set(args.jobs) - names):
+        p.exit(2, f"experiments: unknown job {', '.join(unknown)} of {args.what} (jobs: {', '.join(sorted(names))})\n")
+    return run(args.what, args.root, args.budget, args.fraction, tuple(args.jobs))
 
 
 if __name__ == "__main__":
