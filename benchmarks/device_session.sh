@@ -5,7 +5,7 @@
 #   bash benchmarks/device_session.sh suite SECONDS SECTIONS             # the throughput suite, e.g. 1,5,6
 #                                                                        # (SUITE_FLAGS=--profile: profiles too)
 #   bash benchmarks/device_session.sh figure FIGURE FRACTION SECONDS     # experiments.figures, resumable
-#                                                                        # (FIGURE_FLAGS="--jobs NAME ...")
+#                                                                        # (FIGURE/JOB,JOB: those jobs only)
 #
 # The suite's rows collect in /tmp/suite/throughput.jsonl, so a later call on the still-warm machine
 # runs only the sections still missing. Several commands may follow each other in one call ("suite 400 1,5,6 figure figure1 0.3 150"). Figure runs
@@ -22,7 +22,8 @@ while [ $# -gt 0 ]; do
   case "$1" in
     suite) timeout --foreground -k 20 -s INT "$2" python3 -m benchmarks.throughput --out /tmp/suite --resume --budget $(( $2 - 60 )) --sections ${3//,/ } ${SUITE_FLAGS:-} 2>&1 | tail -c 20000 > "$OUT/suite.log"
            cp /tmp/suite/throughput.jsonl "$OUT/"; shift 3 ;;
-    figure) timeout --foreground -k 40 -s TERM "$4" python3 -m experiments.figures "$2" --root /tmp/olbo-runs --fraction "$3" --budget $(( $4 - 70 )) ${FIGURE_FLAGS:-} 2>&1 | tail -c 20000 >> "$OUT/figures.log"; shift 4 ;;
+    figure) jobs=${2#*/}; [ "$jobs" = "$2" ] && jobs=
+            timeout --foreground -k 40 -s TERM "$4" python3 -m experiments.figures "${2%%/*}" --root /tmp/olbo-runs --fraction "$3" --budget $(( $4 - 70 )) ${jobs:+--jobs ${jobs//,/ }} 2>&1 | tail -c 20000 >> "$OUT/figures.log"; shift 4 ;;
     *) echo "device_session: unknown command $1" >&2; exit 2 ;;
   esac
 done
