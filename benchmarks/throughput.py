@@ -133,9 +133,13 @@ def main(argv=None) -> list[dict]:
     if 1 in args.sections:
         plan.append(("1 rollout", 120, lambda: _quiet(rollout_throughput.main, small or ["--env", "halfcheetah", "--batch", "1024", "8192", "65536", "--steps", "50"])[0]))
     if 5 in args.sections and not args.small:
-        plan.append(("5 raw MJX of the stage's episodes", 60, lambda: [{
+        # the stage's floor as it runs (exploration, then evaluation of the improved policy: two scans),
+        # and the floor of the same 160 episodes in one scan (what evaluating stage k's policy in stage
+        # k+1's collection scan would run against)
+        plan.append(("5 raw MJX of the stage's episodes", 75, lambda: [{
             "env": "halfcheetah", "raw_mjx_s": _raw_episodes_time("halfcheetah", [150, 10], 200),
-            "what": "150 + 10 episodes of 200 steps, raw vmap(mjx.step)"}]))
+            "raw_mjx_one_scan_s": _raw_episodes_time("halfcheetah", [160], 200),
+            "what": "150 + 10 episodes of 200 steps, raw vmap(mjx.step); one_scan: the 160 as one batch"}]))
 
     def stage_section(env: str, algo: str, seeds: int, need: float):
         if 5 in args.sections or (seeds > 1 and 6 in args.sections):
@@ -201,7 +205,8 @@ def summary(rows: list[dict]) -> str:
                       stage_profile.table(r["profile"])]
     raw = [r for r in rows if "raw_mjx_s" in r]
     if raw:
-        lines.append(f"\nraw MJX time of the HalfCheetah stage's real episodes: {raw[0]['raw_mjx_s']:.2f} s")
+        lines.append(f"\nraw MJX time of the HalfCheetah stage's real episodes: {raw[0]['raw_mjx_s']:.2f} s"
+                     + (f" (as one batch of 160: {raw[0]['raw_mjx_one_scan_s']:.2f} s)" if "raw_mjx_one_scan_s" in raw[0] else ""))
     other = [r for r in rows if r["section"] in ("2-3 dynamics", "4 trpo") or "skipped" in r or "error" in r]
     if other:
         lines += ["", "other rows:"] + [json.dumps(r) for r in other]
