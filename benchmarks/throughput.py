@@ -145,17 +145,16 @@ def main(argv=None) -> list[dict]:
         if 5 in args.sections or (seeds > 1 and 6 in args.sections):
             name = f"{'6 sweep' if seeds > 1 else '5 stage'} {algo} {env} x{seeds}"
             extra = stage_profile.timing_overrides(algo)  # OLBO: both timed stages are joint ones
-            prof = args.profile and seeds == 1
-            plan.append((name, need, lambda: [stage_timing(env, algo, seeds, preset, prof, **extra)]))
+            prof = args.profile and seeds == 1  # a profile is one more stage and a trace to read back
+            plan.append((name, need + (60 if prof else 0), lambda: [stage_timing(env, algo, seeds, preset, prof, **extra)]))
 
-    # stage timings first: sections 2-4 have earlier GPU rows in RESULTS.md, these do not; the sweep
-    # rows right after the one-seed row they are compared with
+    # stage timings first: sections 2-4 have earlier GPU rows in RESULTS.md, these do not
     stage_section("halfcheetah", "l1-mb-trpo", 1, 80)
+    stage_section("halfcheetah", "olbo", 1, 140)
     if 6 in args.sections:
         stage_section("halfcheetah", "l1-mb-trpo", 8, 80)
         stage_section("halfcheetah", "l1-mb-trpo", 32, 120)
-        stage_section("halfcheetah", "l1-mb-trpo", 128, 200)
-    stage_section("halfcheetah", "olbo", 1, 120)
+        stage_section("halfcheetah", "l1-mb-trpo", 128, 180)
     stage_section("halfcheetah", "mf-trpo", 1, 120)
     if 2 in args.sections:
         plan.append(("2-3 dynamics", 90, lambda: _quiet(dynamics_throughput.main, small)[0]))
