@@ -148,13 +148,14 @@ def main(argv=None) -> list[dict]:
             prof = args.profile and seeds == 1  # a profile is one more stage and a trace to read back
             plan.append((name, need + (60 if prof else 0), lambda: [stage_timing(env, algo, seeds, preset, prof, **extra)]))
 
-    # stage timings first: sections 2-4 have earlier GPU rows in RESULTS.md, these do not
+    # stage timings first: sections 2-4 have earlier GPU rows in RESULTS.md, these do not; the sweep
+    # rows right after the one-seed row they are compared with
     stage_section("halfcheetah", "l1-mb-trpo", 1, 80)
-    stage_section("halfcheetah", "olbo", 1, 140)
     if 6 in args.sections:
         stage_section("halfcheetah", "l1-mb-trpo", 8, 80)
         stage_section("halfcheetah", "l1-mb-trpo", 32, 120)
         stage_section("halfcheetah", "l1-mb-trpo", 128, 180)
+    stage_section("halfcheetah", "olbo", 1, 140)
     stage_section("halfcheetah", "mf-trpo", 1, 120)
     if 2 in args.sections:
         plan.append(("2-3 dynamics", 90, lambda: _quiet(dynamics_throughput.main, small)[0]))
