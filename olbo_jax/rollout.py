@@ -1,7 +1,8 @@
 """Real MJX rollouts with Ornstein-Uhlenbeck exploration noise (appendix E.4.1).
 
 ``collect`` runs ``N`` episodes of ``T`` steps in parallel, all inside one ``lax.scan`` (no host round
-trip per step), and returns a :class:`Transition` pytree with leaves ``[N, T, ...]``.
+trip per step), and returns a :class:`Transition` pytree with leaves ``[N, T, ...]``; ``collect_groups``
+runs several such collections (their own keys, sizes and noise) as one scan.
 
 The OU process. rllab's ``OUStrategy`` takes an Euler step of length 1,
 ``x <- x + theta (mu - x) + sigma eps``, whose stationary std is ``sigma / sqrt(2 theta - theta^2)``
@@ -13,7 +14,7 @@ stationary std the paper's parameters name. Each episode has its own OU state, s
 
 from __future__ import annotations
 
-from typing import Any, Callable, NamedTuple
+from typing import Any, Callable, NamedTuple, Sequence
 
 import jax
 import jax.numpy as jnp
@@ -75,27 +76,67 @@ def collect(
 
     Returns: :class:`Transition` with leaves ``[N, T, ...]``.
     """
-    if num_episodes <= 0:
-        raise ValueError(f"num_episodes must be positive, got {num_episodes}")
+    (batch,) = collect_groups(
+        env, policy_fn, params, (key,), num_episodes=(num_episodes,), episode_length=episode_length,
+        ou_theta=ou_theta, ou_sigma=(ou_sigma,),
+    )
+    return batch
+
+
+def collect_groups(
+    env,
+    policy_fn: PolicyFn,
+    params: PyTree,
+    keys: Sequence[jax.Array],
+    *,
+    num_episodes: Sequence[int],
+    episode_length: int | None = None,
+    ou_theta: float | jax.Array = 0.15,
+    ou_sigma: Sequence[float | jax.Array],
+) -> tuple[Transition, ...]:
+    """Groups of episodes in one scan: group ``g`` is ``collect(..., keys[g], num_episodes=num_episodes[g],
+    ou_sigma=ou_sigma[g])``, the same draws, so the same episodes (up to the rounding of a larger batch).
+
+    One scan of ``sum(num_episodes)`` episodes costs on a GPU about what a scan of one group does (the
+    physics is latency-bound), so the stage's exploration and evaluation episodes share one
+    (``Config.eval_with_collect``). Each group's policy is called on its own ``[N_g, obs_dim]`` slice with
+    its own key, so a stochastic ``policy_fn`` draws what it draws alone.
+
+    Returns: one :class:`Transition` per group, leaves ``[N_g, T, ...]``.
+    """
+    if not len(keys) == len(num_episodes) == len(ou_sigma) > 0:
+        raise ValueError(f"one key, episode count and ou_sigma per group, got {len(keys)}, {len(num_episodes)}, {len(ou_sigma)}")
+    if min(num_episodes) <= 0:
+        raise ValueError(f"num_episodes must be positive, got {tuple(num_episodes)}")
     horizon = env.episode_length if episode_length is None else int(episode_length)
     if horizon <= 0:
         raise ValueError(f"episode_length must be positive, got {horizon}")
-    key_reset, key_scan = jax.random.split(key)
-    state = jax.vmap(env.reset)(jax.random.split(key_reset, num_episodes))
-    noise = ou_init(num_episodes, env.action_size)
+    bounds = [(sum(num_episodes[:g]), sum(num_episodes[: g + 1])) for g in range(len(num_episodes))]
+    starts, step_keys = [], []
+    for key, n in zip(keys, num_episodes):
+        key_reset, key_scan = jax.random.split(key)
+        starts.append(jax.vmap(env.reset)(jax.random.split(key_reset, n)))
+        step_keys.append(jax.random.split(key_scan, horizon))
+    state = jax.tree_util.tree_map(lambda *x: jnp.concatenate(x), *starts)
+    noise = ou_init(bounds[-1][1], env.action_size)
 
-    def step(carry, k):
+    def step(carry, ks):  # ks [G, 2]: each group's key of this step
         state, noise = carry
-        k_pi, k_ou = jax.random.split(k)
-        noise = ou_step(noise, k_ou, ou_theta, ou_sigma)
-        action = jnp.clip(policy_fn(params, state.obs, k_pi) + noise, -1.0, 1.0)
+        noises, actions = [], []
+        for g, (lo, hi) in enumerate(bounds):
+            k_pi, k_ou = jax.random.split(ks[g])
+            x = ou_step(noise[lo:hi], k_ou, ou_theta, ou_sigma[g])
+            noises.append(x)
+            actions.append(jnp.clip(policy_fn(params, state.obs[lo:hi], k_pi) + x, -1.0, 1.0))
+        noise, action = jnp.concatenate(noises), jnp.concatenate(actions)
         nxt = jax.vmap(env.step)(state, action)
         # done marks the horizon given here, which may be shorter than the env's own
         done = (nxt.info["steps"] >= horizon).astype(jnp.float32)
         return (nxt, noise), Transition(state.obs, action, nxt.reward, nxt.obs, done)
 
-    _, traj = jax.lax.scan(step, (state, noise), jax.random.split(key_scan, horizon))
-    return jax.tree_util.tree_map(lambda x: jnp.swapaxes(x, 0, 1), traj)  # [T, N] -> [N, T]
+    _, traj = jax.lax.scan(step, (state, noise), jnp.stack(step_keys, axis=1))
+    traj = jax.tree_util.tree_map(lambda x: jnp.swapaxes(x, 0, 1), traj)  # [T, N] -> [N, T]
+    return tuple(jax.tree_util.tree_map(lambda x, lo=lo, hi=hi: x[lo:hi], traj) for lo, hi in bounds)
 
 
 def episode_returns(transitions: Transition) -> jax.Array:
