@@ -90,8 +90,8 @@ def _add_config_options(parser: argparse.ArgumentParser) -> None:
             kwargs.update(type=str, nargs="+", metavar="NORM",
                           help=f"mb-trpo only: one or more of {', '.join(cfg.MODEL_LOSSES)}, every one trained with "
                                "every seed in one program (the three MB-TRPO baselines at the cost of about one)")
-        elif isinstance(default, bool):
-            kwargs.update(type=_boolean, metavar="{true,false}")
+        elif isinstance(default, bool):  # the bare option is true: --eval-with-collect, --olbo-policy-kl false
+            kwargs.update(type=_boolean, nargs="?", const=True, metavar="{true,false}")
         elif isinstance(default, tuple):
             kwargs.update(type=_positive_int, nargs="+", metavar="N")
         elif isinstance(default, int):

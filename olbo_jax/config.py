@@ -64,6 +64,11 @@ class Config:
     episode_length: int = 200
     buffer_stages: int = 5
     eval_episodes: int = 10
+    # evaluate each stage's policy inside the next stage's collection scan (stage.py): one 200-step scan a
+    # stage fewer; row k's eval_return is then the policy at the start of stage k, trained on
+    # eval_env_steps = k * episodes_per_stage * episode_length steps, and the final policy's is in
+    # final_eval.jsonl. Model-based algorithms only
+    eval_with_collect: bool = False
 
     # dynamics model (E.3, E.4.2)
     ensemble_size: int = 5
@@ -320,6 +325,10 @@ def validate(config: Config) -> None:
     _require(len(set(config.seeds)) == len(config.seeds), "seeds", "seeds must be distinct")
     for s in config.seeds:
         _require(isinstance(s, int) and not isinstance(s, bool) and 0 <= s < 2**31, "seeds", f"seeds are integers in [0, 2^31), got {s!r}")
+    _require(
+        config.is_model_based or not config.eval_with_collect,
+        "eval_with_collect", "mf-trpo has no collection phase to evaluate in (it collects inside its TRPO steps)",
+    )
     _require(
         config.is_model_based or all(v == 0 for v in config.dg_coef),
         "dg_coef", "the discrepancy loss needs a model-based algorithm, not mf-trpo",
