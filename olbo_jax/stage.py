@@ -11,6 +11,16 @@
 4. **evaluate** the new policy on ``eval_episodes`` fresh real episodes with its mean action (these
    steps are not counted in ``env_steps``).
 
+``eval_with_collect`` (static, off by default; model-based algorithms only) moves phase 4 into the next
+stage's phase 1: one scan runs the ``episodes_per_stage`` exploration episodes and the ``eval_episodes``
+mean-action ones (OU sigma 0), and only the first reach the buffer, the normaliser, ``env_steps`` and
+``train_return``. On a GPU a 200-step scan costs about the same at batch 160 as at 150, so a second scan a
+stage is saved. Stage ``k``'s row then evaluates the policy at the *start* of stage ``k``, the one trained
+on ``eval_env_steps = k * episodes_per_stage * episode_length`` real steps, so a curve starts at the
+initial policy at 0 steps; phase 4 runs no episodes, and the policy after the last stage is evaluated by
+the collection phase run once more on the final state (:meth:`olbo_jax.sweep.Sweep.final_eval`). The PRNG
+stream is the flag-off one, so the two settings train on the same random draws.
+
 The algorithms are configurations of this one stage (``config.algo``): ``mse-``, ``l1-`` and
 ``l2-mb-trpo`` differ only in the model loss's norm (``mb-trpo`` trains several of them in one program, the
 norm a traced index per run, ``HParams.model_loss``); ``mf-trpo`` has no model and spends the same real
@@ -225,20 +235,28 @@ def _init(s: _Setup, key: jax.Array) -> TrainState:
 
 
 def _collect(s: _Setup, state: TrainState, hp: HParams) -> tuple[TrainState, Metrics]:
-    """Phase 1: real episodes with mean action + OU noise into the buffer (E.4.1)."""
+    """Phase 1: real episodes with mean action + OU noise into the buffer (E.4.1).
+
+    With ``eval_with_collect`` the same scan also runs the ``eval_episodes`` of the stage-start policy's
+    mean action (OU sigma 0), which phase 4 would otherwise run after the policy phase: they report
+    ``eval_return`` and ``eval_env_steps`` (the real steps that policy was trained on, ``env_steps``
+    before this collection) and touch nothing else. Their key is folded out of the exploration's, so the
+    run draws the numbers it draws with the flag off.
+    """
     if not s.config.is_model_based:
         return state, {}  # mf-trpo collects inside its TRPO iterations
     state, key = _split(state)
-    batch = rollout.collect(
-        s.env,
-        _mean_policy,
-        (state.policy, state.obs_norm),
-        key,
-        num_episodes=s.config.episodes_per_stage,
-        episode_length=s.config.episode_length,
-        ou_theta=hp.ou_theta,
-        ou_sigma=hp.ou_sigma,
+    groups = [(key, s.config.episodes_per_stage, hp.ou_sigma)]
+    if s.config.eval_with_collect:
+        groups.append((jax.random.fold_in(key, 1), s.config.eval_episodes, 0.0))
+    keys, sizes, sigmas = zip(*groups)
+    batch, *evaluation = rollout.collect_groups(
+        s.env, _mean_policy, (state.policy, state.obs_norm), keys,
+        num_episodes=sizes, episode_length=s.config.episode_length, ou_theta=hp.ou_theta, ou_sigma=sigmas,
     )
+    metrics = {"train_return": rollout.episode_returns(batch).mean()}
+    if evaluation:
+        metrics.update(eval_return=rollout.episode_returns(evaluation[0]).mean(), eval_env_steps=state.env_steps)
     norm = pol.normalizer_update(state.obs_norm, batch.obs)
     state = state.replace(
         buffer=buffer_lib.add(state.buffer, rollout.flatten(batch)),
@@ -246,7 +264,7 @@ def _collect(s: _Setup, state: TrainState, hp: HParams) -> tuple[TrainState, Met
         policy=pol.rebase_normalizer(state.policy, state.obs_norm, norm),
         env_steps=state.env_steps + batch.reward.size,
     )
-    return state, {"train_return": rollout.episode_returns(batch).mean()}
+    return state, metrics
 
 
 def _dg_extra_loss(s: _Setup, state: TrainState, hp: HParams):
@@ -491,17 +509,19 @@ def _improve_policy(
 
 
 def _evaluate(s: _Setup, state: TrainState, hp: HParams) -> tuple[TrainState, Metrics]:
-    """Phase 4: fresh real episodes with the mean action, no noise; not counted in ``env_steps``."""
+    """Phase 4: fresh real episodes with the mean action, no noise; not counted in ``env_steps``.
+
+    With ``eval_with_collect`` no episodes: the next stage's collection evaluates this policy
+    (:func:`_collect`). The key is drawn either way, so flag on and off train on the same draws.
+    """
     state, key = _split(state)
-    batch = rollout.collect(
-        s.env, _mean_policy, (state.policy, state.obs_norm), key,
-        num_episodes=s.config.eval_episodes, episode_length=s.config.episode_length, ou_sigma=0.0,
-    )
-    metrics = {
-        "eval_return": rollout.episode_returns(batch).mean(),
-        "policy_std": jnp.exp(state.policy.log_std).mean(),
-        "env_steps": state.env_steps,
-    }
+    metrics = {"policy_std": jnp.exp(state.policy.log_std).mean(), "env_steps": state.env_steps}
+    if not s.config.eval_with_collect:
+        batch = rollout.collect(
+            s.env, _mean_policy, (state.policy, state.obs_norm), key,
+            num_episodes=s.config.eval_episodes, episode_length=s.config.episode_length, ou_sigma=0.0,
+        )
+        metrics["eval_return"] = rollout.episode_returns(batch).mean()
     return state.replace(stage=state.stage + 1), metrics
 
 
