@@ -1,9 +1,13 @@
-"""What a run writes in its folder: ``config.json`` and ``metrics.jsonl``.
+"""What a run writes in its folder: ``config.json``, ``metrics.jsonl`` and, with ``eval_with_collect``,
+``final_eval.jsonl``.
 
 * ``config.json`` is written once, atomically (a temporary file renamed over), before anything compiles.
 * ``metrics.jsonl`` holds one JSON object per run (seed x hyperparameters) per stage. Each line is written
   whole with one ``write`` and flushed; a reader (and ``--resume``) ignores a partial last line, which only
   a kill in the middle of that write can leave.
+* ``final_eval.jsonl`` (``eval_with_collect`` only) holds one object per run: the run's identifying keys
+  (``run``, ``seed``, the hyperparameters), ``stage`` (stages done), ``env_steps`` and the final policy's
+  ``eval_return``. It is rewritten whole, atomically, each time training ends normally.
 """
 
 from __future__ import annotations
@@ -17,6 +21,7 @@ from typing import Any, Iterable
 
 CONFIG_FILE = "config.json"
 METRICS_FILE = "metrics.jsonl"
+FINAL_EVAL_FILE = "final_eval.jsonl"
 CHECKPOINT_DIR = "checkpoints"
 
 
@@ -61,6 +66,16 @@ def write_json_atomic(path: Path, data: Any) -> None:
     write_atomic(path, (json.dumps(data, indent=2, sort_keys=True) + "\n").encode())
 
 
+def _jsonl(rows: Iterable[dict[str, Any]]) -> bytes:
+    """One JSON line per row, keys sorted, non-finite floats as null."""
+    return b"".join((json.dumps(_clean(r), sort_keys=True) + "\n").encode() for r in rows)
+
+
+def write_jsonl_atomic(path: Path, rows: Iterable[dict[str, Any]]) -> None:
+    """Writes ``rows`` as JSON lines to ``path`` atomically (:func:`write_atomic`)."""
+    write_atomic(path, _jsonl(rows))
+
+
 def _clean(value: Any) -> Any:
     """JSON-safe: non-finite floats become null (JSON has no NaN), numpy scalars become Python ones."""
     if isinstance(value, dict):
@@ -100,7 +115,7 @@ class MetricsWriter:
 
     def write(self, rows: Iterable[dict[str, Any]]) -> None:
         """Appends the rows; on a write error (a full disk) cuts the file back to its last whole line."""
-        payload = b"".join((json.dumps(_clean(r), sort_keys=True) + "\n").encode() for r in rows)
+        payload = _jsonl(rows)
         end = self._file.tell()
         try:
             self._file.write(payload)
@@ -123,5 +138,4 @@ def truncate_metrics(path: Path, keep_stages_below: int) -> None:
     A resume continues from a checkpoint, which may be older than the last metrics written; the lines of
     the stages it repeats are dropped so that each (run, stage) appears once.
     """
-    rows = [r for r in read_metrics(path) if r.get("stage", -1) < keep_stages_below]
-    write_atomic(path, b"".join((json.dumps(r, sort_keys=True) + "\n").encode() for r in rows))
+    write_jsonl_atomic(path, [r for r in read_metrics(path) if r.get("stage", -1) < keep_stages_below])

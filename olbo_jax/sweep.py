@@ -127,6 +127,19 @@ class Sweep:
         _wait(state)
         return state, metrics
 
+    def final_eval(self, state: TrainState, *, fused: bool = False) -> dict[str, np.ndarray]:
+        """``eval_with_collect``: ``eval_return`` and ``eval_env_steps`` ``[R]`` (host) of ``state``'s policy.
+
+        Runs a program the stages already compiled on ``state`` and keeps only the metrics of its
+        evaluation episodes: the collection phase, or with ``fused`` the whole stage (whose evaluation
+        episodes run first, on the policy given; that costs a stage's time). The state it returns is
+        dropped, and on a GPU ``state`` is donated to it: save ``state`` before, and use it no more.
+        """
+        if not self.config.eval_with_collect:
+            raise ValueError("final_eval needs eval_with_collect: without it each stage evaluates its own policy")
+        _, metrics = self.run_phase("step" if fused else "collect", state, jax.device_get(state.stage[0]))
+        return jax.device_get({k: metrics[k] for k in ("eval_return", "eval_env_steps")})
+
     def run_stage(self, state: TrainState, *, fused: bool = False) -> tuple[TrainState, dict[str, np.ndarray], dict[str, float]]:
         """One stage for every run: ``(state, metrics [R] on the host, wall seconds per phase)``.
 

@@ -4,6 +4,7 @@ Layout of a run folder ``DIR``::
 
     DIR/config.json      the resolved config, versions, devices (written before anything compiles)
     DIR/metrics.jsonl    one line per run (seed x hyperparameters) per stage
+    DIR/final_eval.jsonl eval_with_collect only: one line per run, the final policy's eval_return
     DIR/checkpoints/N/   orbax checkpoints of the whole sweep state after N stages (the last K kept)
 
 ``train`` validates everything it can before compiling: a folder that already holds a run is refused
@@ -182,6 +183,10 @@ def train(
     on and the others carry on. 4: a write error (full disk...), reported in one line; the files keep
     their last whole state. 130: stopped by SIGINT / SIGTERM at a stage boundary, after a checkpoint.
     Raises :class:`RunDirError` before compiling anything when ``out`` cannot hold the run.
+
+    With ``config.eval_with_collect`` a run that reaches its last stage with no stop requested (a signal
+    or the ``deadline``) evaluates the final policy and rewrites ``final_eval.jsonl``; a ``resume`` of a
+    finished run does only that.
     """
     from olbo_jax.checkpoint import Checkpointer
     from olbo_jax.sweep import Sweep
@@ -267,8 +272,18 @@ def _loop(config, out, sweep, ckpt, *, resume, progress, fused, on_nonfinite, st
                 print(f"olbo: stopped after stage {stage + 1} ({stop.requested}); --resume continues",
                       file=sys.stderr, flush=True)
                 return EXIT_INTERRUPTED
+        if config.eval_with_collect and not stop.requested:
+            _write_final_eval(out / runlog.FINAL_EVAL_FILE, sweep, state, config.stages, failed, fused=fused)
     finally:
         bar.close()
         writer.close()
         ckpt.close()
     return EXIT_OK
+
+
+def _write_final_eval(path: Path, sweep, state, stages: int, failed: set[int], *, fused: bool) -> None:
+    """``final_eval.jsonl``: each run's identifying keys, ``stage``, ``env_steps`` and the final policy's
+    ``eval_return`` (:meth:`olbo_jax.sweep.Sweep.final_eval`; ``state`` is consumed, saved already)."""
+    m = sweep.final_eval(state, fused=fused)
+    rows = _rows(sweep, {"eval_return": m["eval_return"], "env_steps": m["eval_env_steps"]}, {}, stages)
+    runlog.write_jsonl_atomic(path, [dict(r, failed=True) if r["run"] in failed else r for r in rows])
