@@ -81,7 +81,9 @@ def job_summaries(run_dir: Path) -> list[dict]:
     :data:`REACH`.
 
     ``wall_s`` sums the stages' wall times of one run (every run of a job shares one program), the first
-    stage's compile included.
+    stage's compile included, to the end of the stage whose row holds the point. With ``eval_with_collect`` a
+    curve's last point can be the final policy's (``final_eval.jsonl``), measured after the last stage:
+    it gets the last stage's wall time, and ``stages`` counts stages, not points.
     """
     from olbo_jax import plot, runlog
 
@@ -100,12 +102,12 @@ def job_summaries(run_dir: Path) -> list[dict]:
         out.append({
             "job": run_dir.name, "env": env, "algo": label.split(" (")[0], "label": label, "seeds": n,
             "card": meta.get("device_kind", meta.get("devices", ["?"])[0]),
-            "env_steps": int(x[-1]), "stages": len(x),
+            "env_steps": int(x[-1]), "stages": min(len(x), len(walls)),
             "final": (float(mean[-1]), float(std[-1])),
             "best": (float(mean[best]), float(std[best]), int(x[best])),
             "reach": reach, "steps_to_reach": int(x[hit[0]]) if len(hit) else None,
-            "wall_to_reach_s": float(walls[hit[0]]) if len(hit) else None,
-            "wall_s": float(walls[len(x) - 1]),
+            "wall_to_reach_s": float(walls[min(hit[0], len(walls) - 1)]) if len(hit) else None,
+            "wall_s": float(walls[min(len(x), len(walls)) - 1]),
         })
     return out
 

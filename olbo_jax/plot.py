@@ -22,6 +22,11 @@ def curves(
     hyperparameter (they differ only in the seed) form one curve, across folders too (the ``process-I``
     folders of a multi-host run); a stage enters a curve only when every seed of it has reached that
     stage. Failed (masked) runs are left out.
+
+    A row's x is ``eval_env_steps`` where it has one (``eval_with_collect``: the steps the evaluated
+    policy was trained on, 0 for the first row), else ``env_steps``. A run's line of
+    ``final_eval.jsonl`` (the final policy, ``eval_with_collect``) is its last point when its
+    ``env_steps`` exceed the x of the run's last row.
     """
     groups: dict[str, dict[int, dict[int, tuple[int, float]]]] = defaultdict(lambda: defaultdict(dict))
     for run_dir in map(Path, run_dirs):
@@ -31,14 +36,20 @@ def curves(
         meta = json.loads(config_path.read_text())
         config, sweepable = meta["config"], meta.get("sweepable", [])
         swept = [n for n in sweepable if len(config.get(n, [])) > 1]
+        last: dict[tuple[str, int], int] = {}  # (label, seed) -> its last stage in this folder
         for row in runlog.read_metrics(run_dir / runlog.METRICS_FILE):
             if row.get(metric) is None or row.get("failed"):
                 continue
-            hp = ", ".join(f"{n}={row[n]:g}" for n in swept)
-            # an mb-trpo run with model loss "l2" is the l2-mb-trpo baseline: it gets that curve's label
-            algo = f"{row['model_loss']}-mb-trpo" if "model_loss" in row else config["algo"]
-            label = f"{algo} ({config['env']})" + (f" {hp}" if hp else "")
-            groups[label][row["stage"]][row["seed"]] = (row["env_steps"], row[metric])
+            label = _label(row, config, swept)
+            groups[label][row["stage"]][row["seed"]] = (row.get("eval_env_steps", row["env_steps"]), row[metric])
+            last[label, row["seed"]] = max(row["stage"], last.get((label, row["seed"]), row["stage"]))
+        for row in runlog.read_metrics(run_dir / runlog.FINAL_EVAL_FILE):
+            if row.get(metric) is None or row.get("failed"):
+                continue
+            label = _label(row, config, swept)
+            k = last.get((label, row["seed"]))
+            if k is not None and row["env_steps"] > groups[label][k][row["seed"]][0]:
+                groups[label][k + 1][row["seed"]] = (row["env_steps"], row[metric])
     out = {}
     for label, stages in groups.items():
         seeds = set().union(*(s.keys() for s in stages.values()))
@@ -47,6 +58,14 @@ def curves(
         values = np.array([[v[1] for v in stages[k].values()] for k in complete]).reshape(len(complete), -1)
         out[label] = (steps, values.mean(1), values.std(1), len(seeds))
     return out
+
+
+def _label(row: dict, config: dict, swept: list[str]) -> str:
+    """The curve of a run: its algorithm (an mb-trpo run with model loss "l2" is the l2-mb-trpo baseline's),
+    env and swept hyperparameters."""
+    hp = ", ".join(f"{n}={row[n]:g}" for n in swept)
+    algo = f"{row['model_loss']}-mb-trpo" if "model_loss" in row else config["algo"]
+    return f"{algo} ({config['env']})" + (f" {hp}" if hp else "")
 
 
 def plot_runs(dirs: Sequence[Path], *, output: Path | None = None, metric: str = "eval_return") -> Path:
