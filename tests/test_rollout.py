@@ -97,3 +97,22 @@ def test_ou_noise_restarts_each_episode(swimmer_collect):
     assert np.all(np.abs(first) < 5 * one_step_std)
     # by the end the OU state has grown well past one increment
     assert np.abs(noise[:, -1]).mean() > np.abs(first).mean()
+
+
+def test_groups_are_the_collections_each_would_be_alone(swimmer_collect):
+    """One scan of two groups (exploration with noise, evaluation without) = the two collections apart."""
+    env, run = swimmer_collect
+    params = 0.1 * jax.random.normal(jax.random.PRNGKey(0), (env.observation_size, env.action_size))
+    groups = jax.jit(rollout.collect_groups, static_argnames=("env", "policy_fn", "num_episodes", "episode_length"))
+    k_explore, k_eval = jax.random.PRNGKey(5), jax.random.PRNGKey(6)
+    together = groups(env, _linear_policy, params, (k_explore, k_eval), num_episodes=(N, N), episode_length=T,
+                      ou_sigma=(0.3, 0.0))
+    for got, alone in zip(together, (run(k_explore, ou_sigma=0.3), run(k_eval, ou_sigma=0.0))):
+        for x, y in zip(got, alone):
+            assert x.shape == y.shape
+            # a batch of 2N episodes rounds the physics a little differently from a batch of N (~1e-6)
+            np.testing.assert_allclose(x, y, rtol=1e-4, atol=1e-5)
+    # the groups are different episodes, and only the first has noise
+    assert not np.allclose(together[0].obs[:, 0], together[1].obs[:, 0])
+    np.testing.assert_allclose(together[1].action, jnp.clip(_linear_policy(params, together[1].obs, None), -1, 1), atol=1e-6)
+    assert np.abs(np.asarray(together[0].action - jnp.clip(_linear_policy(params, together[0].obs, None), -1, 1))).mean() > 1e-2

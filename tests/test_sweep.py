@@ -126,3 +126,40 @@ def test_an_mb_trpo_run_is_plotted_under_its_loss_s_baseline(tmp_path):
     assert sorted(curves) == ["l2-mb-trpo (swimmer)", "mse-mb-trpo (swimmer)"]
     x, mean, _, n = curves["mse-mb-trpo (swimmer)"]
     assert n == 2 and list(x) == [80, 160] and list(mean) == [2.5, 3.5]
+
+
+def test_eval_with_collect_evaluates_the_stage_start_policy_in_the_collection_scan():
+    """The fused collection feeds the buffer what the plain one does and evaluates the policy it starts from."""
+    import jax
+
+    from olbo_jax import rollout, stage
+
+    off = Sweep(cfg.make_config("swimmer", "l1-mb-trpo", "smoke"))
+    on = Sweep(cfg.make_config("swimmer", "l1-mb-trpo", "smoke", eval_with_collect=True))
+    start = on.init()
+    plain, _ = off.run_phase("collect", off.init(), 0)
+    fused, m = on.run_phase("collect", start, 0)
+    # the first N episodes are the plain collection's (a batch of N + E rounds the physics ~1e-6 apart)
+    for x, y in zip(jax.tree_util.tree_leaves((fused.buffer, fused.obs_norm)), jax.tree_util.tree_leaves((plain.buffer, plain.obs_norm))):
+        np.testing.assert_allclose(x, y, rtol=1e-4, atol=1e-5)
+    assert int(fused.buffer.count[0]) == int(plain.buffer.count[0]) == 4 * 20
+    assert int(fused.env_steps[0]) == int(plain.env_steps[0]) == 4 * 20
+    np.testing.assert_array_equal(fused.key, plain.key)  # the PRNG stream is the flag-off one
+    # eval_return: E = 2 mean-action episodes of the initial policy, the key folded out of the collection's
+    config = on.config
+    policy, norm = jax.tree_util.tree_map(lambda x: x[0], (start.policy, start.obs_norm))
+    key = jax.random.fold_in(jax.random.split(start.key[0])[1], 1)
+    alone = jax.jit(rollout.collect, static_argnames=("env", "policy_fn", "num_episodes", "episode_length"))(
+        on.env, stage._mean_policy, (policy, norm), key, num_episodes=config.eval_episodes,
+        episode_length=config.episode_length, ou_sigma=0.0,
+    )
+    assert np.isfinite(m["eval_return"][0])
+    np.testing.assert_allclose(m["eval_return"][0], rollout.episode_returns(alone).mean(), rtol=1e-5)
+    assert abs(m["eval_return"][0] - m["train_return"][0]) > 1e-3  # not the exploration episodes' return
+    # eval_env_steps: the real steps the evaluated policy was trained on, env_steps before the collection
+    assert int(m["eval_env_steps"][0]) == 0
+    _, m2 = on.run_phase("collect", fused, 0)
+    assert int(m2["eval_env_steps"][0]) == 4 * 20
+    # phase 4 runs no episodes then: its metrics have no eval_return
+    _, m4 = on.run_phase("eval", fused, 0)
+    assert "eval_return" not in m4 and int(m4["env_steps"][0]) == 4 * 20
