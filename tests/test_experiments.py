@@ -31,3 +31,36 @@ def test_unknown_job_is_one_line_and_exit_2(capsys):
     assert exit_info.value.code == 2
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and "fig9-nope" in err and "fig1-halfcheetah-olbo" in err.split("(jobs:")[1]
+
+
+def test_a_final_evaluation_is_the_last_point_and_walls_stay_per_stage(tmp_path):
+    """eval_with_collect rows (x = eval_env_steps) plus final_eval.jsonl: worked out by hand below."""
+    import json
+
+    from olbo_jax import config as cfg
+    from olbo_jax import plot
+
+    config = cfg.make_config("swimmer", "l1-mb-trpo", "smoke", seeds=(0, 1), eval_with_collect=True)
+    run_dir = tmp_path / "fig1-swimmer-l1"
+    run_dir.mkdir()
+    (run_dir / "config.json").write_text(json.dumps({"config": config.to_json(), "sweepable": list(cfg.SWEEPABLE)}))
+    # seed 0 returns 0, 10, then 40 at the end; seed 1 returns 2, 12, then 44: means 1, 11, 42
+    rows = [{**r, "stage": k, "eval_env_steps": 80 * k, "env_steps": 80 * (k + 1), "eval_return": 10.0 * k + 2 * r["seed"],
+             "time_stage": 10.0 * (k + 1)} for k in range(2) for r in cfg.sweep_runs(config)]
+    (run_dir / "metrics.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))
+
+    def final(env_steps):
+        lines = [{**r, "stage": 2, "env_steps": env_steps, "eval_return": 40.0 + 4 * r["seed"]} for r in cfg.sweep_runs(config)]
+        (run_dir / "final_eval.jsonl").write_text("".join(json.dumps(r) + "\n" for r in lines))
+
+    final(160)
+    ((x, mean, _, n),) = plot.curves([run_dir]).values()
+    assert n == 2 and list(x) == [0, 80, 160] and list(mean) == [1.0, 11.0, 42.0]
+    (summary,) = figures.job_summaries(run_dir)
+    # 2 stages of 10 s and 20 s: walls 10, 30; the final point (reaching swimmer's 30) gets the last stage's
+    assert (summary["stages"], summary["env_steps"], summary["wall_s"]) == (2, 160, 30.0)
+    assert (summary["steps_to_reach"], summary["wall_to_reach_s"]) == (160, 30.0)
+    # a final evaluation no later than the last row (one left from a shorter run) adds no point
+    final(80)
+    ((x, mean, _, _),) = plot.curves([run_dir]).values()
+    assert list(x) == [0, 80] and list(mean) == [1.0, 11.0]

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import time
 from pathlib import Path
 
 import pytest
@@ -113,6 +114,8 @@ def test_a_folder_holding_a_run_is_refused_without_resume(smoke_run):
         (("--algo", "mb-trpo"), "model-loss: mb-trpo needs one or more of mse, l2, l1"),
         (("--algo", "mb-trpo", "--model-loss", "l1", "huber"), "model-loss: one of mse, l2, l1, got 'huber'"),
         (("--model-loss", "l2"), "model-loss: only mb-trpo takes it"),
+        (("--algo", "mf-trpo", "--eval-with-collect"), "eval-with-collect: mf-trpo has no collection phase"),
+        (("--eval-with-collect", "maybe"), "expected true or false, got 'maybe'"),
     ],
 )
 def test_bad_input_is_one_line_and_exit_2(tmp_path, args, message):
@@ -172,3 +175,44 @@ def test_the_compilation_cache_folder_follows_option_then_jax_s_variable_then_xd
     finally:
         jax.config.update("jax_compilation_cache_dir", before)
     assert not (tmp_path / "r").exists()
+
+
+def test_a_bare_boolean_option_is_true():
+    from olbo_jax import cli
+
+    def parse(*args):
+        return cli._build_parser().parse_args(["train", "--out", "x", *args])
+
+    assert parse().eval_with_collect is None  # the preset's value (False)
+    assert parse("--eval-with-collect").eval_with_collect is True
+    assert parse("--eval-with-collect", "false").eval_with_collect is False
+    args = parse("--olbo-policy-kl", "true", "--eval-with-collect", "--seeds", "3")
+    assert args.olbo_policy_kl is True and args.eval_with_collect is True and args.seeds == [3]
+
+
+def test_eval_with_collect_writes_the_final_eval_and_its_curve_starts_at_zero(tmp_path):
+    from olbo_jax import config as cfg
+    from olbo_jax import plot, train
+
+    out = tmp_path / "run"
+    args = ("train", *SMOKE, "--algo", "l1-mb-trpo", "--seeds", "0", "--eval-with-collect", "--out", str(out), "--resume")
+    config = cfg.make_config("swimmer", "l1-mb-trpo", "smoke", seeds=(0,), eval_with_collect=True)
+    # a budget stop (the deadline passed) after the first of 2 stages evaluates no final policy
+    assert train.train(config, out, progress=False, deadline=time.monotonic() - 1) == 130
+    assert len(metrics(out)) == 1 and not (out / "final_eval.jsonl").exists()
+    proc = olbo(*args)
+    assert proc.returncode == 0, proc.stderr
+    rows = metrics(out)  # one per run per stage; row k evaluates the policy trained on k stages' steps
+    assert [(r["stage"], r["eval_env_steps"], r["env_steps"]) for r in rows] == [(0, 0, 80), (1, 80, 160)]
+    (final,) = [json.loads(line) for line in (out / "final_eval.jsonl").read_text().splitlines()]
+    ids = {k: rows[-1][k] for k in ("run", "seed", *SWEEPABLE)}
+    assert {k: final[k] for k in ids} == ids and (final["stage"], final["env_steps"]) == (2, 160)
+    assert isinstance(final["eval_return"], float)
+    ((x, mean, _, n),) = plot.curves([out]).values()
+    assert n == 1 and list(x) == [0, 80, 160]
+    assert list(mean) == pytest.approx([rows[0]["eval_return"], rows[1]["eval_return"], final["eval_return"]])
+    # a resume of the finished run trains nothing and evaluates the final policy again: the same numbers
+    (out / "final_eval.jsonl").unlink()
+    proc = olbo(*args)
+    assert proc.returncode == 0, proc.stderr
+    assert metrics(out) == rows and json.loads((out / "final_eval.jsonl").read_text()) == final
