@@ -272,7 +272,10 @@ def _loop(config, out, sweep, ckpt, *, resume, progress, fused, on_nonfinite, st
                 print(f"olbo: stopped after stage {stage + 1} ({stop.requested}); --resume continues",
                       file=sys.stderr, flush=True)
                 return EXIT_INTERRUPTED
-        if config.eval_with_collect and not stop.requested:
+        if config.eval_with_collect and stop.requested:
+            print(f"olbo: {stop.requested}: the final policy is not evaluated; --resume evaluates it",
+                  file=sys.stderr, flush=True)
+        elif config.eval_with_collect:
             _write_final_eval(out / runlog.FINAL_EVAL_FILE, sweep, state, config.stages, failed, fused=fused)
     finally:
         bar.close()

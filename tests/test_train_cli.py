@@ -190,17 +190,18 @@ def test_a_bare_boolean_option_is_true():
     assert args.olbo_policy_kl is True and args.eval_with_collect is True and args.seeds == [3]
 
 
-def test_eval_with_collect_writes_the_final_eval_and_its_curve_starts_at_zero(tmp_path):
+def test_eval_with_collect_writes_the_final_eval_and_its_curve_starts_at_zero(tmp_path, capsys):
     from olbo_jax import config as cfg
     from olbo_jax import plot, train
 
     out = tmp_path / "run"
     args = ("train", *SMOKE, "--algo", "l1-mb-trpo", "--seeds", "0", "--eval-with-collect", "--out", str(out), "--resume")
-    config = cfg.make_config("swimmer", "l1-mb-trpo", "smoke", seeds=(0,), eval_with_collect=True)
-    # a budget stop (the deadline passed) after the first of 2 stages evaluates no final policy
-    assert train.train(config, out, progress=False, deadline=time.monotonic() - 1) == 130
+    config = cfg.make_config("swimmer", "l1-mb-trpo", "smoke", seeds=(0,), stages=1, eval_with_collect=True)
+    # a 1-stage run whose budget (the deadline) ran out in its last stage: done, but no final evaluation
+    assert train.train(config, out, progress=False, deadline=time.monotonic() - 1) == 0
     assert len(metrics(out)) == 1 and not (out / "final_eval.jsonl").exists()
-    proc = olbo(*args)
+    assert "deadline: the final policy is not evaluated" in capsys.readouterr().err
+    proc = olbo(*args)  # extended to the smoke preset's 2 stages
     assert proc.returncode == 0, proc.stderr
     rows = metrics(out)  # one per run per stage; row k evaluates the policy trained on k stages' steps
     assert [(r["stage"], r["eval_env_steps"], r["env_steps"]) for r in rows] == [(0, 0, 80), (1, 80, 160)]
