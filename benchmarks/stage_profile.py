@@ -91,6 +91,14 @@ def timing_overrides(algo: str) -> dict:
     return {"warmup_stages": 0} if algo == "olbo" else {}
 
 
+def profile_overrides(algo: str) -> dict:
+    """Config overrides of a profiled stage, on top of :func:`timing_overrides`: OLBO's joint phase with 4
+    of its 80 rounds (40 of its 800 TRPO steps). A whole joint phase is some tens of millions of kernels,
+    more than CUPTI's activity buffers hold (it drops events) and more than a call has time to trace and
+    read back; its rounds are all alike, so 4 of them show where a round's time goes."""
+    return {"olbo_trpo_iters_per_stage": 40} if algo == "olbo" else {}
+
+
 def main(argv=None) -> list[dict]:
     from olbo_jax import config as cfg
     from olbo_jax.sweep import Sweep
@@ -102,8 +110,9 @@ def main(argv=None) -> list[dict]:
     p.add_argument("--seeds", type=int, default=1)
     p.add_argument("--small", action="store_true", help="the smoke preset (CPU sizes)")
     args = p.parse_args(argv)
+    overrides = {**timing_overrides(args.algo), **({} if args.small else profile_overrides(args.algo))}
     config = cfg.make_config(args.env, args.algo, "smoke" if args.small else "paper",
-                             seeds=tuple(range(args.seeds)), stages=2, **timing_overrides(args.algo))
+                             seeds=tuple(range(args.seeds)), stages=2, **overrides)
     sweep = Sweep(config)
     state, _, _ = sweep.run_stage(sweep.init())  # compiles every phase
     _, rows = profile_sweep(sweep, state)

@@ -80,11 +80,18 @@ def stage_timing(env: str, algo: str, seeds: int, preset: str, profile: bool = F
     # stage's excess over it is the compile time (section 7)
     state, metrics, phases = sweep.run_stage(state)
     row = {
-        "env": env, "algo": algo, "seeds": seeds, "preset": preset,
+        "env": env, "algo": algo, "seeds": seeds, "preset": preset, "overrides": overrides,
         "first_stage_s": first["time_stage"], "compile_s": first["time_stage"] - phases["time_stage"],
         **phases, "eval_return": float(metrics["eval_return"].mean()),
     }
     if profile:
+        # OLBO's joint phase is profiled on fewer rounds (stage_profile.profile_overrides): its own
+        # program, compiled by one untraced stage first
+        shorter = stage_profile.profile_overrides(algo) if preset == "paper" else {}
+        if shorter:
+            row["profile_overrides"] = shorter
+            sweep = Sweep(cfg.make_config(env, algo, preset, seeds=tuple(range(seeds)), stages=2, **overrides, **shorter))
+            state, _, _ = sweep.run_stage(sweep.init())
         row["profile"] = stage_profile.profile_sweep(sweep, state)[1]
     return row
 
@@ -141,16 +148,20 @@ def main(argv=None) -> list[dict]:
             "raw_mjx_one_scan_s": _raw_episodes_time("halfcheetah", [160], 200),
             "what": "150 + 10 episodes of 200 steps, raw vmap(mjx.step); one_scan: the 160 as one batch"}]))
 
-    def stage_section(env: str, algo: str, seeds: int, need: float):
+    def stage_section(env: str, algo: str, seeds: int, need: float, variant: dict | None = None):
         if 5 in args.sections or (seeds > 1 and 6 in args.sections):
             name = f"{'6 sweep' if seeds > 1 else '5 stage'} {algo} {env} x{seeds}"
-            extra = stage_profile.timing_overrides(algo)  # OLBO: both timed stages are joint ones
+            name += "".join(f" {k.replace('_', '-')}" for k in variant or {})
+            extra = {**stage_profile.timing_overrides(algo), **(variant or {})}  # OLBO: both timed stages joint
             prof = args.profile and seeds == 1  # a profile is one more stage and a trace to read back
-            plan.append((name, need + (60 if prof else 0), lambda: [stage_timing(env, algo, seeds, preset, prof, **extra)]))
+            need += (60 + (100 if stage_profile.profile_overrides(algo) else 0)) if prof else 0
+            plan.append((name, need, lambda: [stage_timing(env, algo, seeds, preset, prof, **extra)]))
 
     # stage timings first: sections 2-4 have earlier GPU rows in RESULTS.md, these do not; the sweep
     # rows right after the one-seed row they are compared with
     stage_section("halfcheetah", "l1-mb-trpo", 1, 80)
+    # the evaluation in the collection scan (Config.eval_with_collect), against the 160-episode floor
+    stage_section("halfcheetah", "l1-mb-trpo", 1, 80, {"eval_with_collect": True})
     if 6 in args.sections:
         stage_section("halfcheetah", "l1-mb-trpo", 8, 80)
         stage_section("halfcheetah", "l1-mb-trpo", 32, 120)
@@ -180,6 +191,11 @@ def main(argv=None) -> list[dict]:
     return rows
 
 
+def _algo(row: dict) -> str:
+    """A stage row's algorithm, with the variant it was timed in."""
+    return row["algo"] + (" eval-with-collect" if row.get("overrides", {}).get("eval_with_collect") else "")
+
+
 def summary(rows: list[dict]) -> str:
     """Markdown tables of the suite's rows."""
     lines = []
@@ -195,13 +211,13 @@ def summary(rows: list[dict]) -> str:
                   "|---|---|---|---|---|---|---|---|---|---|"]
         for r in stages:
             lines.append(
-                f"| {r['env']} | {r['algo']} | {r['seeds']} | {r['time_stage']:.2f} | {r.get('time_collect', 0):.2f} | "
+                f"| {r['env']} | {_algo(r)} | {r['seeds']} | {r['time_stage']:.2f} | {r.get('time_collect', 0):.2f} | "
                 f"{r.get('time_model', 0):.2f} | {r.get('time_policy', 0):.2f} | {r.get('time_eval', 0):.2f} | "
                 f"{r['compile_s']:.0f} | {r['eval_return']:.1f} |"
             )
     for r in stages:
         if r.get("profile"):
-            lines += ["", f"profile of one {r['algo']} {r['env']} stage (jax.profiler, {head['device']}):",
+            lines += ["", f"profile of one {_algo(r)} {r['env']} stage (jax.profiler, {head['device']}):",
                       stage_profile.table(r["profile"])]
     raw = [r for r in rows if "raw_mjx_s" in r]
     if raw:
