@@ -118,6 +118,11 @@ class Sweep:
             lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=self.sharding), shapes
         )
 
+    def program(self, name: str):
+        """The jitted, vmapped program of phase ``name`` (or ``"step"``, the whole stage), called as
+        ``program(state, hparams, stage)``: to ``.lower(...).compile()`` it alone (benchmarks)."""
+        return self._programs[name]
+
     def run_phase(self, name: str, state: TrainState, stage) -> tuple[TrainState, dict[str, jax.Array]]:
         """Phase ``name`` (one of ``stage.phase_names``, or ``"step"``: all four) for every run, waited for.
 
