@@ -76,7 +76,7 @@ def run(figure: str, root: Path, budget: float, fraction: float = 1.0, jobs: tup
 REACH = {"halfcheetah": 300.0, "swimmer": 30.0, "noisy-halfcheetah": 200.0}
 
 
-def job_summaries(run_dir: Path) -> list[dict]:
+def job_summaries(run_dir: Path, curves: dict | None = None) -> list[dict]:
     """Per curve of a job: final and best mean return (+- std over seeds), steps and wall seconds to reach
     :data:`REACH`.
 
@@ -94,13 +94,14 @@ def job_summaries(run_dir: Path) -> list[dict]:
     walls = np.cumsum([r["time_stage"] for r in sorted(rows, key=lambda r: r["stage"]) if r["run"] == first])
     reach = REACH.get(env, float("inf"))
     out = []
-    for label, (x, mean, std, n) in plot.curves([run_dir]).items():
+    for label, (x, mean, std, n) in (plot.curves([run_dir]) if curves is None else curves).items():
         if not len(x):
             continue
         hit = np.flatnonzero(mean >= reach)
         best = int(np.argmax(mean))
         out.append({
             "job": run_dir.name, "env": env, "algo": label.split(" (")[0], "label": label, "seeds": n,
+            "curve": label.replace(f" ({env})", "", 1),  # the algorithm and its swept hyperparameters
             "card": meta.get("device_kind", meta.get("devices", ["?"])[0]),
             "env_steps": int(x[-1]), "stages": min(len(x), len(walls)),
             "final": (float(mean[-1]), float(std[-1])),
@@ -118,7 +119,7 @@ def _row(j: dict) -> str:
 
     reach = f"{j['steps_to_reach']:,} ({j['wall_to_reach_s']:.0f} s)" if j["steps_to_reach"] is not None else "not reached"
     best = f"{pm(j['best'])} at {j['best'][2]:,}" if j["best"] else "-"
-    return (f"| {j['env']} | {j['label'].split(' (')[0]}{j['label'].split(')', 1)[1]} | {j['seeds']} | {j['env_steps']:,} | {pm(j['final'])} | {best} | "
+    return (f"| {j['env']} | {j['curve']} | {j['seeds']} | {j['env_steps']:,} | {pm(j['final'])} | {best} | "
             f"{j['reach']:g}: {reach} | {j['wall_s']:.0f} | {j['card']} |")
 
 
@@ -131,8 +132,8 @@ def report(root: Path, results: Path) -> list[dict]:
              "|---|---|---|---|---|---|---|---|---|"]
     summaries = []
     for figure, prefix in PREFIX.items():
-        dirs = sorted(d for d in root.glob(f"{prefix}*") if (d / "metrics.jsonl").exists())
-        dirs = [d for d in dirs if any(len(c[0]) for c in plot.curves([d]).values())]
+        curves = {d: plot.curves([d]) for d in sorted(root.glob(f"{prefix}*")) if (d / "metrics.jsonl").exists()}
+        dirs = [d for d, c in curves.items() if any(len(x) for x, *_ in c.values())]
         if not dirs:
             continue
         by_env: dict[str, list[Path]] = {}
@@ -144,11 +145,11 @@ def report(root: Path, results: Path) -> list[dict]:
             w = csv.writer(f)
             w.writerow(["job", "curve", "env_steps", "mean_eval_return", "std_eval_return", "seeds"])
             for d in dirs:
-                for label, (x, mean, std, n) in plot.curves([d]).items():
+                for label, (x, mean, std, n) in curves[d].items():
                     for xi, mi, si in zip(x, mean, std):
                         w.writerow([d.name, label, int(xi), f"{mi:.4f}", f"{si:.4f}", n])
         for d in dirs:
-            for summary in job_summaries(d):
+            for summary in job_summaries(d, curves[d]):
                 summaries.append(dict(summary, figure=figure))
                 table.append(_row(summaries[-1]))
     (results / "table.md").write_text("\n".join(table) + "\n")

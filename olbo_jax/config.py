@@ -23,12 +23,14 @@ from typing import Any
 import jax.numpy as jnp
 from flax import struct
 
+from olbo_jax.dynamics import NORMS
+
 ALGOS = ("l1-mb-trpo", "l2-mb-trpo", "mse-mb-trpo", "mf-trpo", "olbo", "mb-trpo")
 PRESETS = ("paper", "smoke")
 # model-loss norm of each model-based algorithm (section 5: the three baselines differ only here);
 # ``mb-trpo`` takes its norms from ``Config.model_loss``, several of them in one program
 MODEL_NORM = {"l1-mb-trpo": "l1", "l2-mb-trpo": "l2", "mse-mb-trpo": "mse", "olbo": "l1"}
-MODEL_LOSSES = ("mse", "l2", "l1")  # the order of olbo_jax.dynamics.NORMS: HParams.model_loss indexes it
+MODEL_LOSSES = NORMS  # the model loss norms, in the order HParams.model_loss indexes (dynamics.error_norm)
 
 SWEEPABLE = (
     "model_lr",
