@@ -65,14 +65,17 @@ def summarize(xspace: str, *, top: int = 8) -> dict:
     }
 
 
-def profile_sweep(sweep, state, *, top: int = 8) -> tuple[object, list[dict]]:
-    """Runs each phase of one stage of ``sweep`` under the profiler; ``(state, one row per phase)``.
+def profile_sweep(sweep, state, *, phases: tuple[str, ...] | None = None, top: int = 8) -> tuple[object, list[dict]]:
+    """Runs each phase of one stage of ``sweep`` (or only ``phases``, in stage order) under the profiler;
+    ``(state, one row per phase)``.
 
     The phases must be compiled already (run a stage first), or the trace times the compiler.
     """
     rows = []
     stage = jax.device_get(state.stage[0])
     for name in sweep.stage.phase_names:
+        if phases is not None and name not in phases:
+            continue
         with tempfile.TemporaryDirectory() as trace_dir:
             with jax.profiler.trace(trace_dir):
                 t0 = time.perf_counter()
@@ -99,6 +102,13 @@ def profile_overrides(algo: str) -> dict:
     return {"olbo_trpo_iters_per_stage": 40} if algo == "olbo" else {}
 
 
+def profile_phases(algo: str) -> tuple[str, ...] | None:
+    """The phases of a profiled stage, or ``None``: all. OLBO's collection and evaluation are L1-MB-TRPO's
+    programs (the same MJX rollout of the same sizes) and its row profiles them already; their trace is
+    four million kernels that take minutes to read back, so OLBO profiles only its own two phases."""
+    return ("model", "policy") if algo == "olbo" else None
+
+
 def main(argv=None) -> list[dict]:
     from olbo_jax import config as cfg
     from olbo_jax.sweep import Sweep
@@ -115,7 +125,7 @@ def main(argv=None) -> list[dict]:
                              seeds=tuple(range(args.seeds)), stages=2, **overrides)
     sweep = Sweep(config)
     state, _, _ = sweep.run_stage(sweep.init())  # compiles every phase
-    _, rows = profile_sweep(sweep, state)
+    _, rows = profile_sweep(sweep, state, phases=None if args.small else profile_phases(args.algo))
     args.out.mkdir(parents=True, exist_ok=True)
     device = jax.devices()[0].device_kind
     with open(args.out / "profile.jsonl", "a") as f:

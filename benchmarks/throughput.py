@@ -92,7 +92,8 @@ def stage_timing(env: str, algo: str, seeds: int, preset: str, profile: bool = F
             row["profile_overrides"] = shorter
             sweep = Sweep(cfg.make_config(env, algo, preset, seeds=tuple(range(seeds)), stages=2, **overrides, **shorter))
             state, _, _ = sweep.run_stage(sweep.init())
-        row["profile"] = stage_profile.profile_sweep(sweep, state)[1]
+        phases = stage_profile.profile_phases(algo) if preset == "paper" else None
+        row["profile"] = stage_profile.profile_sweep(sweep, state, phases=phases)[1]
     return row
 
 
@@ -153,7 +154,9 @@ def main(argv=None) -> list[dict]:
             name = f"{'6 sweep' if seeds > 1 else '5 stage'} {algo} {env} x{seeds}"
             name += "".join(f" {k.replace('_', '-')}" for k in variant or {})
             extra = {**stage_profile.timing_overrides(algo), **(variant or {})}  # OLBO: both timed stages joint
-            prof = args.profile and seeds == 1  # a profile is one more stage and a trace to read back
+            # a profile is one more stage and a trace to read back: of the one-seed rows without a variant
+            # only (the eval-with-collect stage runs the same programs, with 160 episodes in one scan)
+            prof = args.profile and seeds == 1 and not variant
             need += (60 + (100 if stage_profile.profile_overrides(algo) else 0)) if prof else 0
             plan.append((name, need, lambda: [stage_timing(env, algo, seeds, preset, prof, **extra)]))
 

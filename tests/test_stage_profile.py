@@ -42,3 +42,14 @@ def test_each_phase_of_a_stage_gets_its_row():
         assert r["wall_s"] > 0 and r["ops"] > 0 and 0 < r["busy_s"]
     assert int(jax.device_get(state.stage[0])) == 2  # the profiled phases ran a real stage
     assert "| collect |" in stage_profile.table(rows)
+
+
+def test_only_the_named_phases_are_profiled():
+    from olbo_jax import config as cfg
+    from olbo_jax.sweep import Sweep
+
+    sweep = Sweep(cfg.make_config("swimmer", "l1-mb-trpo", "smoke", seeds=(0,)))
+    state, _, _ = sweep.run_stage(sweep.init())
+    _, rows = stage_profile.profile_sweep(sweep, state, phases=("model", "policy"))
+    assert [r["phase"] for r in rows] == ["model", "policy"]
+    assert stage_profile.profile_phases("olbo") == ("model", "policy") and stage_profile.profile_phases("l1-mb-trpo") is None
