@@ -177,11 +177,16 @@ def trpo_objectives(
     *,
     policy_ref: pol.PolicyParams | None = None,
     delta: jax.Array | float = 0.1,
+    model_kl_weight: jax.Array | float = 1.0,
 ):
     """``(surrogate_fn, kl_fn)`` of ``pi~`` on an imagined batch, for :func:`olbo_jax.trpo.trpo`'s update.
 
     ``surrogate_fn(p) = mean(exp(log pi~_p - log pi~_old) A)`` (rllab's surrogate, maximised) and
-    ``kl_fn(p) = mean KL(pi~_old || pi~_p)`` (:func:`kl_parts`, summed).
+    ``kl_fn(p) = mean KL(pi~_old || pi~_p)`` (:func:`kl_parts`, summed), or with ``model_kl_weight`` w
+    (``Config.olbo_model_kl_weight``) ``KL(pi_old || pi_p) + w KL(M_old || M_p)``: TRPO's Fisher matrix is
+    the Hessian of ``kl_fn``, so its model block is scaled by w and its line search holds the weighted sum
+    to ``max_kl``. w = 1 is the KL of ``pi~`` (the reduction as written); a large w shrinks the model's share
+    of each step, and w -> inf leaves the model to the model-learning steps alone.
 
     With ``policy_ref`` (the stage's starting policy ``pi_k``) the neighbourhood of eq. (4.3),
     ``d_KL(pi, pi_k) <= delta``, is enforced too: ``kl_fn`` is ``+inf`` where it is violated, so the line
@@ -201,7 +206,7 @@ def trpo_objectives(
 
     def kl_fn(p):
         policy_kl, model_kl = kl_parts(params_old, p, obs_norm, model_normaliser, batch.obs, batch.action, member)
-        total = policy_kl + model_kl
+        total = policy_kl + model_kl_weight * model_kl
         if policy_ref is None:
             return total
         inside = policy_neighbourhood_kl(p.policy, policy_ref, obs_norm, batch.obs) <= jnp.square(delta)

@@ -44,6 +44,7 @@ SWEEPABLE = (
     "dg_coef",
     "dg_critic_lr",
     "dg_tau",
+    "olbo_model_kl_weight",
 )
 
 
@@ -118,6 +119,10 @@ class Config:
     dg_coef: tuple[float, ...] = (0.0,)  # weight of D^G in the model loss (the paper: 1e-3); 0 is off
     dg_critic_lr: tuple[float, ...] = (1e-3,)  # Adam, DDPG's critic rate
     dg_tau: tuple[float, ...] = (1e-5,)  # target soft update: DDPG's 1e-3, 100 times slower (section 5)
+    # w of OLBO's joint trust region KL(pi_old || pi) + w KL(M_old || M) <= max_kl (augmented.trpo_objectives):
+    # 1 is the KL of pi~ itself (the paper); a larger w moves the model less per step, which leaves the
+    # policy more of the step (experiments/RESULTS.md: at w = 1 the policy gets 0.03 % of it on HalfCheetah)
+    olbo_model_kl_weight: tuple[float, ...] = (1.0,)
 
     # host loop
     checkpoint_every: int = 1
@@ -211,6 +216,7 @@ class HParams:
     dg_coef: jnp.ndarray
     dg_critic_lr: jnp.ndarray
     dg_tau: jnp.ndarray
+    olbo_model_kl_weight: jnp.ndarray
     model_loss: jnp.ndarray  # int32 index into MODEL_LOSSES; read only when Config.traced_model_loss
 
 
@@ -379,6 +385,7 @@ def validate(config: Config) -> None:
         "dg_coef": (lambda v: v >= 0, ">= 0"),
         "dg_critic_lr": (lambda v: v > 0, "> 0"),
         "dg_tau": (lambda v: 0 <= v <= 1, "in [0, 1]"),
+        "olbo_model_kl_weight": (lambda v: v > 0, "> 0"),
     }
     for name, (ok, text) in ranges.items():
         values = getattr(config, name)

@@ -434,6 +434,7 @@ def _joint_iteration(s: _Setup, hp: HParams, policy_ref: pol.PolicyParams, state
     surrogate_fn, kl_fn = augmented.trpo_objectives(
         params, state.obs_norm, normaliser, batch, member, adv,
         policy_ref=policy_ref if s.config.olbo_policy_kl else None, delta=hp.kl_radius,
+        model_kl_weight=hp.olbo_model_kl_weight,
     )
     new, trpo_state, info = s.optimizer.update(
         state.trpo_state, params, surrogate_fn=surrogate_fn, kl_fn=kl_fn, hparams=_trpo_hparams(hp)

@@ -116,6 +116,7 @@ def test_imagined_rollouts_take_the_sampled_member_s_prediction_as_the_next_stat
         (dict(warmup_stages=-1), "warmup-stages: must be >= 0"),
         (dict(model_std_init=0.0), "model-std-init: must be > 0"),
         (dict(kl_radius=0.0), "kl-radius: must be > 0"),
+        (dict(olbo_model_kl_weight=0.0), "olbo-model-kl-weight: must be > 0"),
     ],
 )
 def test_bad_olbo_settings_name_the_field(overrides, message):
@@ -204,6 +205,26 @@ def test_a_trpo_step_on_the_augmented_policy_moves_the_model_within_the_radius()
     assert float(model_kl) > 1e-4  # the model's distribution moved, not only its parameters
     assert float(kl_fn(new)) <= 0.01 * (1 + 1e-5)
     np.testing.assert_allclose(float(policy_kl + model_kl), float(info.kl_after), rtol=1e-5)
+
+
+def test_a_heavier_model_kl_leaves_the_policy_more_of_the_step():
+    """kl_fn = KL_pi + w KL_M: the step holds the weighted sum to max_kl, and a larger w moves the model less
+    and the policy more (w is traced: one compiled step serves both)."""
+    params, norm, obs_norm, batch, member, adv = _trpo_case(jax.random.PRNGKey(7))
+    opt, hp = trpo_lib.trpo(cg_iters=10, max_backtracks=15), trpo_lib.TRPOHParams(max_kl=0.01)
+
+    @jax.jit
+    def step(w):
+        surr, kl_fn = aug.trpo_objectives(params, obs_norm, norm, batch, member, adv, model_kl_weight=w)
+        new, _, info = opt.update(opt.init(params), params, surrogate_fn=surr, kl_fn=kl_fn, hparams=hp)
+        return info, aug.kl_parts(params, new, obs_norm, norm, batch.obs, batch.action, member)
+
+    (even, (p1, m1)), (heavy, (p2, m2)) = step(1.0), step(100.0)
+    assert bool(even.accepted) and bool(heavy.accepted)
+    np.testing.assert_allclose(float(p2 + 100.0 * m2), float(heavy.kl_after), rtol=1e-4)  # float32 sums
+    assert float(heavy.kl_after) <= 0.01 * (1 + 1e-5)
+    assert float(m2) < float(m1) and float(p2) > float(p1)
+    assert float(p2) / float(p2 + m2) > float(p1) / float(p1 + m1)
 
 
 def test_the_policy_neighbourhood_of_eq_4_3_holds_when_asked():
