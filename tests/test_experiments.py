@@ -64,3 +64,19 @@ def test_a_final_evaluation_is_the_last_point_and_walls_stay_per_stage(tmp_path)
     final(80)
     ((x, mean, _, _),) = plot.curves([run_dir]).values()
     assert list(x) == [0, 80] and list(mean) == [1.0, 11.0]
+
+
+def test_every_job_of_every_figure_is_a_valid_paper_config(tmp_path, monkeypatch):
+    """Each job's overrides make a config (a typo or an out-of-range value fails here, not on the GPU), and
+    its folder name carries the prefix ``report`` reads."""
+    from olbo_jax import train
+
+    trained = []
+    monkeypatch.setattr(train, "train", lambda config, out, **kw: trained.append((out.name, config)) or 0)
+    for figure, jobs in figures.FIGURES.items():
+        assert figures.run(figure, tmp_path, budget=60, fraction=0.01) == 0
+        assert all(name.startswith(figures.PREFIX[figure]) for name, *_ in jobs)
+    configs = dict(trained)
+    assert len(configs) == sum(map(len, figures.FIGURES.values()))
+    weights = configs["abl-halfcheetah-olbo-kl-weight"]
+    assert weights.olbo_model_kl_weight == (1e3, 1e4, 1e5) and weights.sweep_size == 9
