@@ -69,6 +69,19 @@ class AugmentedParams(NamedTuple):
     model_log_std: jax.Array
 
 
+def blocks(params: AugmentedParams) -> tuple:
+    """``(policy, (model, model_log_std))``: the two blocks of ``pi~``'s Fisher matrix for
+    ``trpo(block_cg=True)``. It is block-diagonal over them, as :func:`kl_parts`' model term does not
+    depend on the policy's parameters (the batch's actions are data)."""
+    return (params.policy, (params.model, params.model_log_std))
+
+
+def from_blocks(b: tuple) -> AugmentedParams:
+    """The inverse of :func:`blocks`."""
+    policy, (model, log_std) = b
+    return AugmentedParams(policy, model, log_std)
+
+
 def model_log_std_init(obs_dim: int, std: float = 0.1) -> jax.Array:
     """``[obs_dim]`` filled with ``log(std)``."""
     return jnp.full((obs_dim,), math.log(std), jnp.float32)

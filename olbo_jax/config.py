@@ -96,6 +96,10 @@ class Config:
     olbo_trpo_steps: int = 10  # TRPO steps on pi~ = (pi, M) per round
     olbo_trpo_iters_per_stage: int = 800  # TRPO steps of a joint stage in all (80 rounds)
     olbo_policy_kl: bool = False  # also enforce d_KL(pi, pi_k) <= kl_radius, eq. (4.3) (the paper drops it)
+    # the joint step's natural gradient by one CG per block, the policy's and the model's (trpo.py); off:
+    # one CG over pi~ (rllab's TRPO on the augmented policy), whose 10 iterations leave the policy hardly more
+    # than a scaled gradient beside the 1.3M-parameter model (experiments/RESULTS.md)
+    olbo_block_cg: bool = False
     model_std_init: float = 0.1  # initial std of pi~'s model noise, in normalised-delta units
 
     # the critic of the discrepancy bound D^G (eq. (4.8), E.3); off while every dg_coef is 0
@@ -120,8 +124,8 @@ class Config:
     dg_critic_lr: tuple[float, ...] = (1e-3,)  # Adam, DDPG's critic rate
     dg_tau: tuple[float, ...] = (1e-5,)  # target soft update: DDPG's 1e-3, 100 times slower (section 5)
     # w of OLBO's joint trust region KL(pi_old || pi) + w KL(M_old || M) <= max_kl (augmented.trpo_objectives):
-    # 1 is the KL of pi~ itself (the paper); a larger w moves the model less per step, which leaves the
-    # policy more of the step (experiments/RESULTS.md: at w = 1 the policy gets 0.03 % of it on HalfCheetah)
+    # 1 is the KL of pi~ itself (the paper); with olbo_block_cg a larger w moves the model less per step and
+    # leaves the policy more of it (experiments/RESULTS.md); with the shared CG it starves the policy further
     olbo_model_kl_weight: tuple[float, ...] = (1.0,)
 
     # host loop

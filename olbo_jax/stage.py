@@ -436,9 +436,17 @@ def _joint_iteration(s: _Setup, hp: HParams, policy_ref: pol.PolicyParams, state
         policy_ref=policy_ref if s.config.olbo_policy_kl else None, delta=hp.kl_radius,
         model_kl_weight=hp.olbo_model_kl_weight,
     )
-    new, trpo_state, info = s.optimizer.update(
-        state.trpo_state, params, surrogate_fn=surrogate_fn, kl_fn=kl_fn, hparams=_trpo_hparams(hp)
-    )
+    if s.config.olbo_block_cg:  # one CG for the policy's block of the Fisher matrix, one for the model's
+        optimizer = trpo_lib.trpo(cg_iters=s.config.cg_iters, max_backtracks=s.config.max_backtracks, block_cg=True)
+        new, trpo_state, info = optimizer.update(
+            state.trpo_state, augmented.blocks(params), hparams=_trpo_hparams(hp),
+            surrogate_fn=lambda b: surrogate_fn(augmented.from_blocks(b)), kl_fn=lambda b: kl_fn(augmented.from_blocks(b)),
+        )
+        new = augmented.from_blocks(new)
+    else:
+        new, trpo_state, info = s.optimizer.update(
+            state.trpo_state, params, surrogate_fn=surrogate_fn, kl_fn=kl_fn, hparams=_trpo_hparams(hp)
+        )
     policy_kl, model_kl = augmented.kl_parts(params, new, state.obs_norm, normaliser, batch.obs, batch.action, member)
     state = state.replace(
         policy=new.policy, model=state.model.replace(params=new.model), model_log_std=new.model_log_std,

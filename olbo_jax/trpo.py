@@ -21,6 +21,13 @@ so the same code optimises the Gaussian policy, or the augmented policy ``(polic
 of OLBO (appendix E.1). Loop counts (``cg_iters``, ``max_backtracks``) are static; the radius, damping
 and backtrack ratio are traced (:class:`TRPOHParams`), so a sweep over them is a ``vmap``.
 
+Block CG (``trpo(block_cg=True)``): ``params`` a tuple (or NamedTuple) of blocks whose KL terms are
+independent, so that ``F`` is block-diagonal (OLBO's ``KL(pi) + KL(M)``: the model's KL does not depend on
+the policy's parameters), and step 2 solves ``(F_ii + damping I) x_i = g_i`` for each block by its own
+``cg_iters`` CG steps; steps 3 and 4 are unchanged, on the joint ``D``. Exact CG would give the same ``x``;
+truncated, one shared CG fits its Krylov polynomial (the same for every block) to the block of largest
+curvature, and a block of small curvature gets hardly more than a scaled gradient.
+
 Conjugate gradient: ``jax.scipy.sparse.linalg.cg`` works on pytrees and under ``jit`` and ``vmap`` in
 jax 0.10 (a ``while_loop`` that stops at ``maxiter`` or ``|r|^2 <= atol^2``), so we use it with
 ``maxiter=cg_iters`` and rllab's residual tolerance ``r.r < 1e-10`` (``atol = 1e-5``).
@@ -151,16 +158,35 @@ def natural_gradient(
     damping: float | jax.Array = 1e-5,
     cg_iters: int = 10,
     residual_tol: float = 1e-10,
+    block_cg: bool = False,
 ) -> tuple[PyTree, PyTree]:
     """``(x, g)`` with ``g = grad surrogate_fn(params)`` and ``x ~ (F + damping I)^-1 g`` (``cg_iters`` CG steps).
 
     CG starts at 0 and stops early when ``r.r < residual_tol`` (rllab's ``cg``). Both are pytrees like
-    ``params``.
+    ``params``. With ``block_cg`` (``params`` a tuple or NamedTuple of blocks, ``F`` block-diagonal over
+    them), each block is solved by its own CG on its diagonal block of ``F`` (module docstring).
     """
     g = jax.grad(surrogate_fn)(params)
-    matvec = lambda v: fisher_vector_product(kl_fn, params, v, damping)  # noqa: E731
-    x, _ = cg(matvec, g, tol=0.0, atol=residual_tol**0.5, maxiter=cg_iters)
-    return x, g
+    solve = lambda matvec, b: cg(matvec, b, tol=0.0, atol=residual_tol**0.5, maxiter=cg_iters)[0]  # noqa: E731
+    if not block_cg:
+        return solve(lambda v: fisher_vector_product(kl_fn, params, v, damping), g), g
+    if not isinstance(params, tuple):
+        raise TypeError(f"block_cg needs params as a tuple or NamedTuple of blocks, got {type(params).__name__}")
+    zeros = jax.tree_util.tree_map(jnp.zeros_like, params)
+
+    def block_matvec(i):
+        # (F + damping I) restricted to block i: the product with a tangent that is v in block i, 0 elsewhere
+        return lambda v: fisher_vector_product(kl_fn, params, _with_block(zeros, i, v), damping)[i]
+
+    return _with_blocks(params, [solve(block_matvec(i), g[i]) for i in range(len(params))]), g
+
+
+def _with_blocks(like: tuple, blocks: list) -> tuple:
+    return type(like)(*blocks) if hasattr(like, "_fields") else type(like)(blocks)
+
+
+def _with_block(like: tuple, i: int, block) -> tuple:
+    return _with_blocks(like, [block if j == i else b for j, b in enumerate(like)])
 
 
 def line_search(
@@ -195,8 +221,9 @@ def line_search(
     return new_params, accepted, k, surrogate_after, kl_after
 
 
-def trpo(cg_iters: int = 10, max_backtracks: int = 15, residual_tol: float = 1e-10) -> TRPO:
-    """The TRPO step as an optax-like ``(init, update)`` pair; the arguments are static loop sizes.
+def trpo(cg_iters: int = 10, max_backtracks: int = 15, residual_tol: float = 1e-10, block_cg: bool = False) -> TRPO:
+    """The TRPO step as an optax-like ``(init, update)`` pair; the arguments are static (loop sizes, and
+    ``block_cg``: one CG per block of a tuple of ``params``, module docstring).
 
     ``update(state, params, *, surrogate_fn, kl_fn, hparams=TRPOHParams())`` takes one natural-gradient
     step of ``params`` (any pytree of float arrays): ``surrogate_fn(params) -> scalar`` is maximised,
@@ -221,7 +248,7 @@ def trpo(cg_iters: int = 10, max_backtracks: int = 15, residual_tol: float = 1e-
         return TRPOState(jnp.zeros((), jnp.int32))
 
     def update(state, params, *, surrogate_fn, kl_fn, hparams: TRPOHParams = TRPOHParams()):
-        return _trpo_update(state, params, surrogate_fn, kl_fn, hparams, cg_iters, max_backtracks, residual_tol)
+        return _trpo_update(state, params, surrogate_fn, kl_fn, hparams, cg_iters, max_backtracks, residual_tol, block_cg)
 
     return TRPO(init, update)
 
@@ -230,10 +257,11 @@ def _tree_vdot(a: PyTree, b: PyTree) -> jax.Array:
     return sum(jnp.vdot(x, y) for x, y in zip(jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b)))
 
 
-def _trpo_update(state, params, surrogate_fn, kl_fn, hparams, cg_iters, max_backtracks, residual_tol):
+def _trpo_update(state, params, surrogate_fn, kl_fn, hparams, cg_iters, max_backtracks, residual_tol, block_cg=False):
     surrogate_before = surrogate_fn(params)
     x, g = natural_gradient(
-        surrogate_fn, kl_fn, params, damping=hparams.damping, cg_iters=cg_iters, residual_tol=residual_tol
+        surrogate_fn, kl_fn, params, damping=hparams.damping, cg_iters=cg_iters, residual_tol=residual_tol,
+        block_cg=block_cg,
     )
     shs = _tree_vdot(x, fisher_vector_product(kl_fn, params, x, hparams.damping))
     step_size = jnp.sqrt(2.0 * hparams.max_kl / (shs + 1e-8))

@@ -227,6 +227,33 @@ def test_a_heavier_model_kl_leaves_the_policy_more_of_the_step():
     assert float(p2) / float(p2 + m2) > float(p1) / float(p1 + m1)
 
 
+def test_block_cg_steps_the_augmented_policy_inside_the_joint_radius():
+    """trpo(block_cg=True) on blocks(pi~): one CG for the policy, one for the model; the joint KL is held."""
+    params, norm, obs_norm, batch, member, adv = _trpo_case(jax.random.PRNGKey(7))
+    surrogate_fn, kl_fn = aug.trpo_objectives(params, obs_norm, norm, batch, member, adv)
+    assert aug.from_blocks(aug.blocks(params)) == params
+    opt, hp = trpo_lib.trpo(cg_iters=10, max_backtracks=15, block_cg=True), trpo_lib.TRPOHParams(max_kl=0.01)
+    new, _, info = jax.jit(lambda b: opt.update(
+        opt.init(b), b, hparams=hp,
+        surrogate_fn=lambda x: surrogate_fn(aug.from_blocks(x)), kl_fn=lambda x: kl_fn(aug.from_blocks(x))))(aug.blocks(params))
+    new = aug.from_blocks(new)
+    assert bool(info.accepted) and float(info.surrogate_after) > float(info.surrogate_before)
+    policy_kl, model_kl = aug.kl_parts(params, new, obs_norm, norm, batch.obs, batch.action, member)
+    assert float(policy_kl) > 1e-5 and float(model_kl) > 1e-5
+    np.testing.assert_allclose(float(policy_kl + model_kl), float(info.kl_after), rtol=1e-4)
+    assert float(info.kl_after) <= 0.01 * (1 + 1e-5)
+
+
+def test_a_joint_stage_with_block_cg_runs_and_holds_the_radius():
+    from olbo_jax.sweep import Sweep
+
+    sweep = Sweep(cfg.make_config("swimmer", "olbo", "smoke", warmup_stages=0, olbo_block_cg=True))
+    _, m, _ = sweep.run_stage(sweep.init())
+    m = {k: float(np.asarray(v)[0]) for k, v in m.items()}
+    assert m["olbo_joint"] == 1.0 and m["trpo_accepted"] > 0 and m["olbo_model_kl"] > 0 and m["olbo_policy_kl"] > 0
+    assert 0 < m["trpo_kl"] <= 0.01 * (1 + 1e-5)
+
+
 def test_the_policy_neighbourhood_of_eq_4_3_holds_when_asked():
     params, norm, obs_norm, batch, member, adv = _trpo_case(jax.random.PRNGKey(7))
     opt, hp = trpo_lib.trpo(cg_iters=10, max_backtracks=15), trpo_lib.TRPOHParams(max_kl=0.01)

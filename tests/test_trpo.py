@@ -148,6 +148,40 @@ def _from_scratch(params, new, norm, obs, action, adv):
     return pol.kl(m0, s0, m1, s1).mean(), jnp.mean(ratio * adv), jax.hessian(kl_flat)(flat)
 
 
+def _two_block_case():
+    """A block-diagonal quadratic KL whose blocks' curvatures differ by 1e6 (the policy's and the model's
+    in OLBO's joint step), and a linear surrogate; the dense solve per block is the reference."""
+    rng = np.random.default_rng(0)
+
+    def spd(n, scale):
+        q, _ = np.linalg.qr(rng.normal(size=(n, n)))
+        return (q * (scale * np.logspace(0, 1, n))) @ q.T
+
+    a_mat, b_mat = spd(4, 1e-3), spd(6, 1e3)
+    g_a, g_b = rng.normal(size=4), rng.normal(size=6)
+    p0 = (jnp.zeros(4), {"w": jnp.zeros(6)})
+    kl = lambda p: 0.5 * (p[0] @ jnp.asarray(a_mat) @ p[0] + p[1]["w"] @ jnp.asarray(b_mat) @ p[1]["w"])  # noqa: E731
+    surr = lambda p: p[0] @ jnp.asarray(g_a) + p[1]["w"] @ jnp.asarray(g_b)  # noqa: E731
+    return p0, surr, kl, (np.linalg.solve(a_mat, g_a), np.linalg.solve(b_mat, g_b))
+
+
+def test_block_cg_solves_each_block_where_one_shared_cg_does_not():
+    p0, surr, kl, (x_a, x_b) = _two_block_case()
+    # 6 iterations: enough for each block alone (4 and 6 dimensions), not for the 10 together
+    shared, _ = T.natural_gradient(surr, kl, p0, damping=0.0, cg_iters=6)
+    blocked, _ = T.natural_gradient(surr, kl, p0, damping=0.0, cg_iters=6, block_cg=True)
+    np.testing.assert_allclose(blocked[0], x_a, rtol=1e-3)
+    np.testing.assert_allclose(blocked[1]["w"], x_b, rtol=1e-3)
+    # the shared CG's small-curvature block is far from its solve (the failure block_cg mends)
+    assert np.linalg.norm(np.asarray(shared[0]) - x_a) > 0.5 * np.linalg.norm(x_a)
+    # the whole step: the joint KL held to max_kl, by the line search on the joint kl_fn
+    opt = T.trpo(cg_iters=6, block_cg=True)
+    new, _, info = jax.jit(lambda p: opt.update(opt.init(p), p, surrogate_fn=surr, kl_fn=kl))(p0)
+    assert bool(info.accepted) and float(info.kl_after) <= 0.01 * (1 + 1e-5)
+    with pytest.raises(TypeError, match="tuple or NamedTuple"):
+        T.natural_gradient(lambda p: jnp.sum(p["w"]), lambda p: 0.5 * jnp.sum(p["w"] ** 2), {"w": jnp.zeros(2)}, block_cg=True)
+
+
 def test_update_stays_in_the_trust_region_and_improves():
     params, norm, obs, action, adv = _problem(jax.random.PRNGKey(2))
     hp = T.TRPOHParams()
