@@ -38,16 +38,15 @@ FIGURES = {
     "horizon1000": [(f"h1000-{algo}", "halfcheetah", algo, 4, 7, {"episode_length": 1000, "episodes_per_stage": 30,
                                                                  "imagine_horizon": 200})
                     for algo in ("l1-mb-trpo", "olbo")],
-    # not a figure of the paper: OLBO's joint trust region with the model's KL weighted by w (the paper's is
-    # w = 1, figure1's olbo job). At w = 1 the policy gets about 0.03 % of each joint step on HalfCheetah
-    # (experiments/RESULTS.md), so w = 1e3 / 1e4 / 1e5 would give it, to first order, about 15-30 / 60-80 /
-    # 95 %; 3 joint stages
-    # after the 3 warm-up ones, against figure1's l1-mb-trpo at the same steps
-    "olbo-kl-weight": [("abl-halfcheetah-olbo-kl-weight", "halfcheetah", "olbo", 3, 6,
-                        {"olbo_model_kl_weight": (1e3, 1e4, 1e5)})],
+    # not a figure of the paper: OLBO's joint step with one CG per block (policy, model) instead of one shared
+    # CG, at model-KL weights 1 (the paper's joint KL), 10 and 100. With the shared CG the policy gets 0.03 %
+    # of each joint step on HalfCheetah; with block CG, 13 % at 1 and 91 % at 100 (experiments/RESULTS.md,
+    # measured on the CPU). 3 joint stages after the 3 warm-up ones, against figure1's l1-mb-trpo and olbo
+    "olbo-block-cg": [("abl-halfcheetah-olbo-block-cg", "halfcheetah", "olbo", 3, 6,
+                       {"olbo_block_cg": True, "olbo_model_kl_weight": (1.0, 10.0, 100.0)})],
 }
 # a figure's run folders are those under --root named with its prefix (jobs of earlier layouts too)
-PREFIX = {"figure1": "fig1-", "figure2": "fig2-", "horizon1000": "h1000-", "olbo-kl-weight": "abl-"}
+PREFIX = {"figure1": "fig1-", "figure2": "fig2-", "horizon1000": "h1000-", "olbo-block-cg": "abl-"}
 
 
 def run(figure: str, root: Path, budget: float, fraction: float = 1.0, jobs: tuple[str, ...] = ()) -> int:

@@ -78,5 +78,5 @@ def test_every_job_of_every_figure_is_a_valid_paper_config(tmp_path, monkeypatch
         assert all(name.startswith(figures.PREFIX[figure]) for name, *_ in jobs)
     configs = dict(trained)
     assert len(configs) == sum(map(len, figures.FIGURES.values()))
-    weights = configs["abl-halfcheetah-olbo-kl-weight"]
-    assert weights.olbo_model_kl_weight == (1e3, 1e4, 1e5) and weights.sweep_size == 9
+    ablation = configs["abl-halfcheetah-olbo-block-cg"]
+    assert ablation.olbo_block_cg and ablation.olbo_model_kl_weight == (1.0, 10.0, 100.0) and ablation.sweep_size == 9
