@@ -191,6 +191,7 @@ class _Setup(NamedTuple):
     config: Config
     env: Any
     optimizer: trpo_lib.TRPO
+    joint_optimizer: trpo_lib.TRPO  # OLBO's joint step, on augmented.blocks(pi~): one CG per block if olbo_block_cg
     policy_config: pol.GaussianMLPPolicy
     dyn_config: dynamics.DynamicsConfig | None
     fit_steps: int
@@ -436,17 +437,13 @@ def _joint_iteration(s: _Setup, hp: HParams, policy_ref: pol.PolicyParams, state
         policy_ref=policy_ref if s.config.olbo_policy_kl else None, delta=hp.kl_radius,
         model_kl_weight=hp.olbo_model_kl_weight,
     )
-    if s.config.olbo_block_cg:  # one CG for the policy's block of the Fisher matrix, one for the model's
-        optimizer = trpo_lib.trpo(cg_iters=s.config.cg_iters, max_backtracks=s.config.max_backtracks, block_cg=True)
-        new, trpo_state, info = optimizer.update(
-            state.trpo_state, augmented.blocks(params), hparams=_trpo_hparams(hp),
-            surrogate_fn=lambda b: surrogate_fn(augmented.from_blocks(b)), kl_fn=lambda b: kl_fn(augmented.from_blocks(b)),
-        )
-        new = augmented.from_blocks(new)
-    else:
-        new, trpo_state, info = s.optimizer.update(
-            state.trpo_state, params, surrogate_fn=surrogate_fn, kl_fn=kl_fn, hparams=_trpo_hparams(hp)
-        )
+    # the blocks (policy, (model, std)) flatten to pi~'s leaves in the same order, so with one shared CG the
+    # step is the one on pi~ itself; with olbo_block_cg each block gets its own CG
+    new, trpo_state, info = s.joint_optimizer.update(
+        state.trpo_state, augmented.blocks(params), hparams=_trpo_hparams(hp),
+        surrogate_fn=lambda b: surrogate_fn(augmented.from_blocks(b)), kl_fn=lambda b: kl_fn(augmented.from_blocks(b)),
+    )
+    new = augmented.from_blocks(new)
     policy_kl, model_kl = augmented.kl_parts(params, new, state.obs_norm, normaliser, batch.obs, batch.action, member)
     state = state.replace(
         policy=new.policy, model=state.model.replace(params=new.model), model_log_std=new.model_log_std,
@@ -562,6 +559,8 @@ def make_stage(config: Config, env) -> Stage:
         config=config,
         env=env,
         optimizer=trpo_lib.trpo(cg_iters=config.cg_iters, max_backtracks=config.max_backtracks),
+        joint_optimizer=trpo_lib.trpo(cg_iters=config.cg_iters, max_backtracks=config.max_backtracks,
+                                      block_cg=config.olbo_block_cg),
         policy_config=pol.GaussianMLPPolicy(hidden=config.policy_hidden),
         dyn_config=dynamics_config(config, env) if model_based else None,
         use_dg=config.uses_discrepancy,

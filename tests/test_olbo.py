@@ -350,7 +350,8 @@ def _critic_stage_state(stage: int):
 
 def test_critic_is_frozen_from_the_set_stage_on_and_dg_weighs_in_only_then():
     config = cfg.Config(dg_coef=(1e-3,), dg_critic_stages=3)
-    setup = stage_lib._Setup(config, None, None, None, None, 0, use_dg=config.uses_discrepancy)
+    setup = stage_lib._Setup(config, env=None, optimizer=None, joint_optimizer=None, policy_config=None,
+                             dyn_config=None, fit_steps=0, use_dg=config.uses_discrepancy)
     hp = cfg.stack_hparams(cfg.sweep_runs(config))
     hp = jax.tree_util.tree_map(lambda x: x[0], hp)
     batch = _td_batch(jax.random.PRNGKey(18))
