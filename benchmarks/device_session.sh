@@ -7,6 +7,7 @@
 #   bash benchmarks/device_session.sh figure FIGURE FRACTION SECONDS     # experiments.figures, resumable
 #                                                                        # (FIGURE/JOB,JOB: those jobs only)
 #   bash benchmarks/device_session.sh run200k SECONDS OPT,OPT|-            # the 200k-step L1 run, timed
+#   bash benchmarks/device_session.sh sac SECONDS SEED                   # Brax SAC peer (benchmarks.brax_sac)
 #
 # The suite's rows collect in /tmp/suite/throughput.jsonl, so a later call on the still-warm machine
 # runs only the sections still missing. Several commands may follow each other in one call ("suite 400 1,5,6 figure figure1 0.3 150"). Figure runs
@@ -32,10 +33,13 @@ while [ $# -gt 0 ]; do
                --preset paper --stages 7 --out "/tmp/$name" $opt > "/tmp/r200k/$name.log" 2>&1
              echo "rc $? wall $(python3 -c "import time; print(round(time.time() - $t0, 1))") s" >> "/tmp/r200k/$name.log"
              cp "/tmp/$name/metrics.jsonl" "/tmp/r200k/$name-metrics.jsonl" 2>/dev/null; tail -3 "/tmp/r200k/$name.log"; shift 3 ;;
+    sac) # the peer of experiments' horizon1000 job, same card and sitting; its sac.jsonl lands beside the runs
+         timeout --foreground -k 20 -s TERM "$2" python3 -m benchmarks.brax_sac --out "/tmp/olbo-runs/sac-seed$3" --seed "$3" \
+           > "/tmp/r200k/sac-seed$3.log" 2>&1; echo "rc $?" >> "/tmp/r200k/sac-seed$3.log"; tail -5 "/tmp/r200k/sac-seed$3.log"; shift 3 ;;
     *) echo "device_session: unknown command $1" >&2; exit 2 ;;
   esac
 done
-(cd /tmp/olbo-runs && tar czf "$OUT/runs.tgz" $(find . -name config.json -o -name metrics.jsonl -o -name final_eval.jsonl) 2>/dev/null)
+(cd /tmp/olbo-runs && tar czf "$OUT/runs.tgz" $(find . -name config.json -o -name metrics.jsonl -o -name final_eval.jsonl -o -name sac.jsonl) 2>/dev/null)
 [ -n "$(ls /tmp/r200k)" ] && tar czf "$OUT/run200k.tgz" -C /tmp/r200k .  # at most 8 files come back: one archive
 cat "$OUT/suite.log" 2>/dev/null | tail -40
 tail -15 "$OUT/figures.log" 2>/dev/null

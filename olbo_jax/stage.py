@@ -322,7 +322,20 @@ def _imagined_iteration(s: _Setup, hp: HParams, state: TrainState, _) -> tuple[T
     )
     # imagined actions are the Gaussian samples themselves (the model sees them clipped)
     state, metrics = trpo_batch_update(state, batch, hp, s.optimizer, clipped_actions=False)
+    metrics.update(_imagined_batch_metrics(batch, state.model.normaliser))
     return _train_critic(s, hp, state, batch, metrics)
+
+
+def _imagined_batch_metrics(batch: rollout.Transition, normaliser: dynamics.Normaliser) -> Metrics:
+    """How far an imagined batch ``[N, T, ...]`` strays: its mean and median return, and its largest
+    ``|obs - obs_mean| / obs_std`` (the model's input normalisation, E.4.2; the real data sits within a few).
+
+    A ReLU ensemble rolled out of its data grows with its input, so a few diverging trajectories can carry
+    the mean return to +-1e7 while the median stays at the scale of the real returns.
+    """
+    returns = rollout.episode_returns(batch)
+    z = jnp.abs((batch.obs - normaliser.obs_mean) / normaliser.obs_std)
+    return {"batch_return": returns.mean(), "batch_return_median": jnp.median(returns), "batch_obs_zmax": z.max()}
 
 
 def _train_critic(s: _Setup, hp: HParams, state: TrainState, batch: rollout.Transition, metrics: Metrics):
@@ -368,9 +381,12 @@ def _real_iteration(s: _Setup, hp: HParams, state: TrainState, _) -> tuple[Train
 
 def _iteration_metrics(m: Metrics, model_based: bool) -> Metrics:
     """Means over a phase's TRPO iterations: ``trpo_*``, the batch return, ``dg_*`` and ``olbo_*`` as named."""
-    metrics = {(k if k.startswith(("dg_", "olbo_")) else f"trpo_{k}"): v.mean() for k, v in m.items() if k != "batch_return"}
+    batch_keys = {"batch_return", "batch_return_median", "batch_obs_zmax"}
+    metrics = {(k if k.startswith(("dg_", "olbo_")) else f"trpo_{k}"): v.mean() for k, v in m.items() if k not in batch_keys}
     # model-based: the return of imagined batches; mf-trpo: of the real batches (its exploration)
     metrics["imagined_return" if model_based else "train_return"] = m["batch_return"].mean()
+    if model_based:  # means over the phase's batches of each batch's median return and largest |z|
+        metrics.update(imagined_return_median=m["batch_return_median"].mean(), imagined_obs_zmax=m["batch_obs_zmax"].mean())
     return metrics
 
 
@@ -450,7 +466,7 @@ def _joint_iteration(s: _Setup, hp: HParams, policy_ref: pol.PolicyParams, state
         baseline=pol.baseline_fit(features, returns), trpo_state=trpo_state,
     )
     metrics = {
-        "batch_return": rollout.episode_returns(batch).mean(),
+        **_imagined_batch_metrics(batch, normaliser),
         "kl": info.kl_after,
         "surrogate_gain": info.surrogate_after - info.surrogate_before,
         "accepted": info.accepted.astype(jnp.float32),

@@ -37,7 +37,8 @@ REQUIRED = {
     "trpo_kl": float, "trpo_surrogate_gain": float, "trpo_accepted": float, "time_stage": float,
     "time_collect": float, "time_model": float, "time_policy": float, "time_eval": float,
 }
-MODEL_KEYS = {"model_train_loss": float, "model_holdout_loss": float, "imagined_return": float}
+MODEL_KEYS = {"model_train_loss": float, "model_holdout_loss": float, "imagined_return": float,
+              "imagined_return_median": float, "imagined_obs_zmax": float}
 
 
 @pytest.mark.parametrize("algo", BASELINES)
