@@ -39,14 +39,17 @@ FIGURES = {
                                                                  "imagine_horizon": 200})
                     for algo in ("l1-mb-trpo", "olbo")],
     # not a figure of the paper: OLBO's joint step with one CG per block (policy, model) instead of one shared
-    # CG, at model-KL weights 1 (the paper's joint KL), 10 and 100. With the shared CG the policy gets 0.03 %
-    # of each joint step on HalfCheetah; with block CG, 13 % at 1 and 91 % at 100 (experiments/RESULTS.md,
-    # measured on the CPU). 3 joint stages after the 3 warm-up ones, against figure1's l1-mb-trpo and olbo
+    # CG, at model-KL weights 1 (the paper's joint KL) and 100 (a third weight, 10, did not fit the device
+    # budget). With the shared CG the policy gets 0.03 % of each joint step on HalfCheetah; with block CG,
+    # 13 % at 1 and 91 % at 100 (experiments/RESULTS.md, measured on the CPU). 3 joint stages after the 3
+    # warm-up ones, against figure1's l1-mb-trpo and olbo
     "olbo-block-cg": [("abl-halfcheetah-olbo-block-cg", "halfcheetah", "olbo", 3, 6,
-                       {"olbo_block_cg": True, "olbo_model_kl_weight": (1.0, 10.0, 100.0)})],
+                       {"olbo_block_cg": True, "olbo_model_kl_weight": (1.0, 100.0)})],
 }
 # a figure's run folders are those under --root named with its prefix (jobs of earlier layouts too)
 PREFIX = {"figure1": "fig1-", "figure2": "fig2-", "horizon1000": "h1000-", "olbo-block-cg": "abl-"}
+# runs of other figures drawn in a figure's plots as its reference (the ablation against Figure 1's curves)
+REFERENCE = {"olbo-block-cg": ("fig1-halfcheetah-mb-trpo", "fig1-halfcheetah-olbo")}
 
 
 def run(figure: str, root: Path, budget: float, fraction: float = 1.0, jobs: tuple[str, ...] = ()) -> int:
@@ -145,8 +148,10 @@ def report(root: Path, results: Path) -> list[dict]:
         by_env: dict[str, list[Path]] = {}
         for d in dirs:
             by_env.setdefault(json.loads((d / "config.json").read_text())["config"]["env"], []).append(d)
+        refs = [root / r for r in REFERENCE.get(figure, ()) if (root / r / "metrics.jsonl").exists()]
         for env, env_dirs in by_env.items():
-            plot.plot_runs(env_dirs, output=results / f"{figure}-{env}.png")
+            env_refs = [r for r in refs if json.loads((r / "config.json").read_text())["config"]["env"] == env]
+            plot.plot_runs(env_dirs + env_refs, output=results / f"{figure}-{env}.png")
         with open(results / f"{figure}.csv", "w", newline="") as f:
             w = csv.writer(f)
             w.writerow(["job", "curve", "env_steps", "mean_eval_return", "std_eval_return", "seeds"])

@@ -79,4 +79,34 @@ def test_every_job_of_every_figure_is_a_valid_paper_config(tmp_path, monkeypatch
     configs = dict(trained)
     assert len(configs) == sum(map(len, figures.FIGURES.values()))
     ablation = configs["abl-halfcheetah-olbo-block-cg"]
-    assert ablation.olbo_block_cg and ablation.olbo_model_kl_weight == (1.0, 10.0, 100.0) and ablation.sweep_size == 9
+    assert ablation.olbo_block_cg and ablation.olbo_model_kl_weight == (1.0, 100.0) and ablation.sweep_size == 6
+
+
+def test_report_draws_a_figures_reference_runs_in_its_plot_only(tmp_path, monkeypatch):
+    """The ablation's plot carries Figure 1's HalfCheetah curves; its table and CSV hold its own runs."""
+    import json
+
+    from olbo_jax import config as cfg
+    from olbo_jax import plot
+
+    def fake_run(name, env, algo, **overrides):
+        config = cfg.make_config(env, algo, "smoke", seeds=(0, 1), **overrides)
+        d = tmp_path / "runs" / name
+        d.mkdir(parents=True)
+        (d / "config.json").write_text(json.dumps({"config": config.to_json(), "sweepable": list(cfg.SWEEPABLE)}))
+        rows = [{**r, "stage": k, "env_steps": 80 * (k + 1), "eval_return": float(k), "time_stage": 1.0}
+                for k in range(2) for r in cfg.sweep_runs(config)]
+        (d / "metrics.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))
+
+    fake_run("abl-halfcheetah-olbo-block-cg", "halfcheetah", "olbo", olbo_block_cg=True, olbo_model_kl_weight=(1.0, 100.0))
+    fake_run("fig1-halfcheetah-olbo", "halfcheetah", "olbo")
+    fake_run("fig1-swimmer-olbo", "swimmer", "olbo")
+    drawn = {}
+    real_plot = plot.plot_runs
+    monkeypatch.setattr(plot, "plot_runs", lambda dirs, output: drawn.setdefault(output.name, [d.name for d in dirs]) and real_plot(dirs, output=output))
+    summaries = figures.report(tmp_path / "runs", tmp_path / "results")
+    assert drawn["olbo-block-cg-halfcheetah.png"] == ["abl-halfcheetah-olbo-block-cg", "fig1-halfcheetah-olbo"]
+    assert drawn["figure1-swimmer.png"] == ["fig1-swimmer-olbo"]
+    ablation = [s for s in summaries if s["figure"] == "olbo-block-cg"]
+    assert len(ablation) == 2 and {s["job"] for s in ablation} == {"abl-halfcheetah-olbo-block-cg"}
+    assert (tmp_path / "results" / "olbo-block-cg-halfcheetah.png").stat().st_size > 0
