@@ -39,11 +39,11 @@ FIGURES = {
                                                                  "imagine_horizon": 200})
                     for algo in ("l1-mb-trpo", "olbo")],
     # not a figure of the paper: OLBO's joint step with one CG per block (policy, model) instead of one shared
-    # CG, at model-KL weights 1 (the paper's joint KL) and 100 (a third weight, 10, did not fit the device
-    # budget). With the shared CG the policy gets 0.03 % of each joint step on HalfCheetah; with block CG,
-    # 13 % at 1 and 91 % at 100 (experiments/RESULTS.md, measured on the CPU). 3 joint stages after the 3
-    # warm-up ones, against figure1's l1-mb-trpo and olbo
-    "olbo-block-cg": [("abl-halfcheetah-olbo-block-cg", "halfcheetah", "olbo", 3, 6,
+    # CG, at model-KL weights 1 (the paper's joint KL) and 100, 2 seeds each (4 runs: what one call fits after
+    # a session's failed starts). With the shared CG the policy gets 0.03 % of each joint step on
+    # HalfCheetah; with block CG, 13 % at 1 and 91 % at 100 (experiments/RESULTS.md, measured on the CPU).
+    # 3 joint stages after the 3 warm-up ones, against figure1's l1-mb-trpo and olbo
+    "olbo-block-cg": [("abl-halfcheetah-olbo-block-cg", "halfcheetah", "olbo", 2, 6,
                        {"olbo_block_cg": True, "olbo_model_kl_weight": (1.0, 100.0)})],
 }
 # a figure's run folders are those under --root named with its prefix (jobs of earlier layouts too)

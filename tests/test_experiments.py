@@ -79,7 +79,7 @@ def test_every_job_of_every_figure_is_a_valid_paper_config(tmp_path, monkeypatch
     configs = dict(trained)
     assert len(configs) == sum(map(len, figures.FIGURES.values()))
     ablation = configs["abl-halfcheetah-olbo-block-cg"]
-    assert ablation.olbo_block_cg and ablation.olbo_model_kl_weight == (1.0, 100.0) and ablation.sweep_size == 6
+    assert ablation.olbo_block_cg and ablation.olbo_model_kl_weight == (1.0, 100.0) and ablation.sweep_size == 4
 
 
 def test_report_draws_a_figures_reference_runs_in_its_plot_only(tmp_path, monkeypatch):
