@@ -238,6 +238,7 @@ def imagine(
     *,
     horizon: int,
     member_mode: str = "random",
+    obs_bound: jax.Array | float = 0.0,
 ) -> tuple[Transition, jax.Array]:
     """Rollouts of ``pi~`` in ``M~``: the next state *is* the model's sample, all steps in one ``lax.scan``.
 
@@ -247,6 +248,10 @@ def imagine(
 
     Args:
       start_obs: ``[B, obs_dim]``; horizon, member_mode: static.
+      obs_bound: traced; > 0 clips the state ``M~`` reads off the action, ``dynamics.bound_obs(s')``, as an
+        env clips an action: the reward and the next step see the bounded state, the transition's
+        ``next_obs`` stays the sample (the action part of ``pi~``, whose density the TRPO step takes).
+        0 (the default, the paper's) for none.
     Returns:
       ``(Transition [B, T, ...], member [B, T] int32)``; ``done`` is 1 at the last step (a time limit).
     """
@@ -266,8 +271,9 @@ def imagine(
         z, log_std = model_dist(params.model, model_normaliser, params.model_log_std, obs, action, member)
         z = z + jnp.exp(log_std) * jax.random.normal(k_noise, z.shape, z.dtype)
         next_obs = obs + dynamics.denormalise_delta(model_normaliser, z)
+        state = dynamics.bound_obs(model_normaliser, next_obs, obs_bound)
         done = jnp.full((batch,), t == horizon - 1, jnp.float32)
-        return next_obs, (Transition(obs, action, reward_fn(obs, action, next_obs), next_obs, done), member)
+        return state, (Transition(obs, action, reward_fn(obs, action, state), next_obs, done), member)
 
     _, (traj, members) = jax.lax.scan(step, start_obs, (jax.random.split(key_scan, horizon), jnp.arange(horizon)))
     swap = lambda x: jnp.swapaxes(x, 0, 1)  # noqa: E731  [T, B] -> [B, T]

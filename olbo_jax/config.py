@@ -45,6 +45,7 @@ SWEEPABLE = (
     "dg_critic_lr",
     "dg_tau",
     "olbo_model_kl_weight",
+    "imagine_obs_bound",
 )
 
 
@@ -127,6 +128,9 @@ class Config:
     # 1 is the KL of pi~ itself (the paper); with olbo_block_cg a larger w moves the model less per step and
     # leaves the policy more of it (experiments/RESULTS.md); with the shared CG it starves the policy further
     olbo_model_kl_weight: tuple[float, ...] = (1.0,)
+    # imagined states clipped to the model's obs mean +- this many stds (dynamics.bound_obs); 0 is the
+    # paper's: unbounded, where a few trajectories of a seed can reach 2,000 stds (experiments/RESULTS.md)
+    imagine_obs_bound: tuple[float, ...] = (0.0,)
 
     # host loop
     checkpoint_every: int = 1
@@ -221,6 +225,7 @@ class HParams:
     dg_critic_lr: jnp.ndarray
     dg_tau: jnp.ndarray
     olbo_model_kl_weight: jnp.ndarray
+    imagine_obs_bound: jnp.ndarray
     model_loss: jnp.ndarray  # int32 index into MODEL_LOSSES; read only when Config.traced_model_loss
 
 
@@ -390,6 +395,7 @@ def validate(config: Config) -> None:
         "dg_critic_lr": (lambda v: v > 0, "> 0"),
         "dg_tau": (lambda v: 0 <= v <= 1, "in [0, 1]"),
         "olbo_model_kl_weight": (lambda v: v > 0, "> 0"),
+        "imagine_obs_bound": (lambda v: v >= 0, ">= 0 (0: no bound)"),
     }
     for name, (ok, text) in ranges.items():
         values = getattr(config, name)

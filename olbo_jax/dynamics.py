@@ -295,6 +295,20 @@ def denormalise_delta(normaliser: Normaliser, z: jax.Array) -> jax.Array:
     return normaliser.delta_mean + normaliser.delta_std * z
 
 
+def bound_obs(normaliser: Normaliser, obs: jax.Array, bound: jax.Array | float) -> jax.Array:
+    """``obs [..., obs_dim]`` clipped to ``obs_mean +- bound * obs_std`` (the model's input normalisation);
+    ``bound`` 0 (static or traced) leaves it as is.
+
+    An imagined trajectory that leaves the data can blow up: a ReLU network grows with its input, so each
+    step feeds the next a larger state (experiments/RESULTS.md measured 2,000 standard deviations). The
+    bound keeps such a trajectory at the edge of the data instead. The paper does not bound its states.
+    """
+    if _is_static_zero(bound):
+        return obs
+    lo, hi = normaliser.obs_mean - bound * normaliser.obs_std, normaliser.obs_mean + bound * normaliser.obs_std
+    return jnp.where(bound > 0, jnp.clip(obs, lo, hi), obs)
+
+
 def predict(params: Params, normaliser: Normaliser, obs: jax.Array, action: jax.Array) -> jax.Array:
     """Every member's next-state mean ``s + denormalise(z)``.
 
@@ -563,6 +577,7 @@ def imagine(
     member_mode: str = "random",
     noise_std: jax.Array | float = 0.0,
     action_bound: float | None = 1.0,
+    obs_bound: jax.Array | float = 0.0,
 ) -> Transition:
     """A batch of imagined trajectories through the ensemble, all ``horizon`` steps in one ``lax.scan``.
 
@@ -581,6 +596,8 @@ def imagine(
       horizon, member_mode, action_bound: static. ``noise_std``: traced scalar.
       action_bound: the model sees ``clip(action, -bound, bound)`` (the project's envs act in [-1, 1]);
         ``None`` feeds the action unclipped. The returned ``action`` is the policy's, unclipped.
+      obs_bound: each next state is :func:`bound_obs`'d (before the reward and the next step); traced
+        scalar, 0 (the default, the paper's) for none.
     Returns:
       :class:`Transition` with leaves ``[B, T, ...]``; ``done`` is 1 at the last step (a time limit).
     """
@@ -607,7 +624,7 @@ def imagine(
         z = z[members, jnp.arange(batch)]  # [B, obs], each trajectory's member
         if not _is_static_zero(noise_std):  # a deterministic model skips the draw
             z = z + noise_std * jax.random.normal(k_noise, z.shape, z.dtype)
-        next_obs = obs + denormalise_delta(normaliser, z)
+        next_obs = bound_obs(normaliser, obs + denormalise_delta(normaliser, z), obs_bound)
         reward = reward_fn(obs, action, next_obs)
         done = jnp.full((batch,), t == horizon - 1, jnp.float32)
         return next_obs, Transition(obs, action, reward, next_obs, done)

@@ -319,6 +319,7 @@ def _imagined_iteration(s: _Setup, hp: HParams, state: TrainState, _) -> tuple[T
     batch = dynamics.imagine(
         state.model.params, state.model.normaliser, pol.policy_fn, (state.policy, state.obs_norm),
         s.env.reward, start, k_imagine, horizon=s.config.imagine_horizon, member_mode=s.config.imagine_member,
+        obs_bound=hp.imagine_obs_bound,
     )
     # imagined actions are the Gaussian samples themselves (the model sees them clipped)
     state, metrics = trpo_batch_update(state, batch, hp, s.optimizer, clipped_actions=False)
@@ -445,7 +446,7 @@ def _joint_iteration(s: _Setup, hp: HParams, policy_ref: pol.PolicyParams, state
     normaliser = state.model.normaliser
     batch, member = augmented.imagine(
         params, state.obs_norm, normaliser, s.env.reward, start, k_imagine,
-        horizon=s.config.imagine_horizon, member_mode=s.config.imagine_member,
+        horizon=s.config.imagine_horizon, member_mode=s.config.imagine_member, obs_bound=hp.imagine_obs_bound,
     )
     features, adv, returns = _advantages(state, batch, hp)
     surrogate_fn, kl_fn = augmented.trpo_objectives(

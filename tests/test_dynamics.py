@@ -371,12 +371,15 @@ def _reward(obs, action, next_obs):
     return next_obs[..., 0] - 0.1 * jnp.sum(jnp.square(action), -1) + 0.01 * obs[..., 1]
 
 
-def _true_rollout(a, b, k_mat, s0, horizon):
-    """numpy reference: states, actions and rewards of the linear system under the tanh policy."""
+def _true_rollout(a, b, k_mat, s0, horizon, box=None):
+    """numpy reference: states, actions and rewards of the linear system under the tanh policy; ``box``
+    ``(lo, hi)`` clips each next state (before its reward and the next step)."""
     s, rewards, states = np.asarray(s0, np.float64), [], []
     for _ in range(horizon):
         u = np.tanh(s @ np.asarray(k_mat))
         s2 = s @ a.T + u @ b.T
+        if box is not None:
+            s2 = np.clip(s2, *box)
         rewards.append(s2[:, 0] - 0.1 * np.sum(u**2, -1) + 0.01 * s[:, 1])
         states.append(s2)
         s = s2
@@ -405,6 +408,25 @@ def test_imagined_rewards_of_an_exact_model_equal_the_true_ones():
     np.testing.assert_array_equal(traj.obs[:, 1:], traj.next_obs[:, :-1])
     np.testing.assert_array_equal(traj.done[:, -1], 1.0)
     np.testing.assert_array_equal(traj.done[:, :-1], 0.0)
+
+
+def test_a_bound_on_imagined_states_clips_each_next_state_before_its_reward_and_the_next_step():
+    """An unstable exact model (eigenvalues 1.6) runs away; bounded at 2 stds it stays in the box, step for
+    step as the clipped numpy system; a traced bound of 0 is no bound."""
+    a_unstable = 1.6 * np.eye(OBS, dtype=np.float32)
+    params = _exact_linear_params([(a_unstable, B_TRUE)] * 2, NRM)
+    s0 = jax.random.normal(jax.random.PRNGKey(0), (16, OBS))
+    run = jax.jit(functools.partial(dynamics.imagine, policy_fn=_linear_policy, reward_fn=_reward, horizon=12))
+    lo, hi = (np.asarray(NRM.obs_mean) + sign * 2.0 * np.asarray(NRM.obs_std) for sign in (-1, 1))
+    bounded = run(params, NRM, policy_params=K_MAT, start_obs=s0, key=jax.random.PRNGKey(1), obs_bound=jnp.float32(2.0))
+    states, rewards = _true_rollout(a_unstable, B_TRUE, K_MAT, s0, 12, box=(lo, hi))
+    np.testing.assert_allclose(bounded.next_obs, states, rtol=1e-4, atol=1e-4)
+    np.testing.assert_allclose(bounded.reward, rewards, rtol=1e-4, atol=1e-4)
+    assert np.all(np.asarray(bounded.next_obs) >= lo - 1e-6) and np.all(np.asarray(bounded.next_obs) <= hi + 1e-6)
+    assert np.mean(np.isclose(np.asarray(bounded.next_obs), hi) | np.isclose(np.asarray(bounded.next_obs), lo)) > 0.5
+    free = run(params, NRM, policy_params=K_MAT, start_obs=s0, key=jax.random.PRNGKey(1), obs_bound=jnp.float32(0.0))
+    np.testing.assert_allclose(free.next_obs, _true_rollout(a_unstable, B_TRUE, K_MAT, s0, 12)[0], rtol=1e-4, atol=1e-3)
+    assert np.abs(np.asarray(free.next_obs[:, -1])).max() > 10 * hi.max()
 
 
 @pytest.mark.parametrize("mode", dynamics.MEMBER_MODES)

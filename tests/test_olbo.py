@@ -106,6 +106,24 @@ def test_imagined_rollouts_take_the_sampled_member_s_prediction_as_the_next_stat
     assert np.all(np.asarray(fixed) == np.asarray(fixed[:, :1]))
 
 
+def test_a_state_bound_clips_the_state_m_tilde_reads_off_the_action_not_the_action():
+    """With ``obs_bound`` the next step and the reward see ``bound_obs(s')``; the transition keeps the
+    sample ``s'``, the action part of ``pi~`` whose density the joint step takes."""
+    params, norm, obs_norm = _params(jax.random.PRNGKey(0), log_std=(-30.0, -30.0)), _normaliser(), _obs_norm()
+    params = params._replace(model=[{"w": 3.0 + params.model[0]["w"], "b": params.model[0]["b"]}])  # runs away
+    start = jax.random.normal(jax.random.PRNGKey(19), (16, OBS))
+    reward = lambda s, a, s1: s1[..., 0]  # noqa: E731
+    batch, member = aug.imagine(params, obs_norm, norm, reward, start, jax.random.PRNGKey(20), horizon=4,
+                                obs_bound=jnp.float32(1.5))
+    bounded = dynamics.bound_obs(norm, batch.next_obs, 1.5)
+    assert np.any(np.asarray(bounded) != np.asarray(batch.next_obs))  # some samples left the box
+    np.testing.assert_array_equal(np.asarray(batch.obs[:, 1:]), np.asarray(bounded[:, :-1]))
+    np.testing.assert_allclose(np.asarray(batch.reward), np.asarray(bounded[..., 0]))
+    every = dynamics.predict(params.model, norm, batch.obs.reshape(-1, OBS), jnp.clip(batch.action, -1, 1).reshape(-1, ACT))
+    mean = np.asarray(every)[np.asarray(member).ravel(), np.arange(64)].reshape(16, 4, OBS)
+    np.testing.assert_allclose(np.asarray(batch.next_obs), mean, rtol=1e-5, atol=1e-5)  # the unclipped sample
+
+
 @pytest.mark.parametrize(
     "overrides, message",
     [
@@ -117,6 +135,7 @@ def test_imagined_rollouts_take_the_sampled_member_s_prediction_as_the_next_stat
         (dict(model_std_init=0.0), "model-std-init: must be > 0"),
         (dict(kl_radius=0.0), "kl-radius: must be > 0"),
         (dict(olbo_model_kl_weight=0.0), "olbo-model-kl-weight: must be > 0"),
+        (dict(imagine_obs_bound=-1.0), "imagine-obs-bound: must be >= 0"),
     ],
 )
 def test_bad_olbo_settings_name_the_field(overrides, message):
