@@ -45,9 +45,14 @@ FIGURES = {
     # 3 joint stages after the 3 warm-up ones, against figure1's l1-mb-trpo and olbo
     "olbo-block-cg": [("abl-halfcheetah-olbo-block-cg", "halfcheetah", "olbo", 2, 6,
                        {"olbo_block_cg": True, "olbo_model_kl_weight": (1.0, 100.0)})],
+    # not a figure of the paper either: L1-MB-TRPO with imagined states unbounded (the paper's, its own
+    # control here) and bounded at 10 stds of the data (--imagine-obs-bound); a few imagined trajectories of
+    # some seeds reach 2,000 stds (experiments/RESULTS.md). 3 seeds each, 6 stages
+    "obs-bound": [("abl-halfcheetah-l1-obs-bound", "halfcheetah", "l1-mb-trpo", 3, 6, {"imagine_obs_bound": (0.0, 10.0)})],
 }
 # a figure's run folders are those under --root named with its prefix (jobs of earlier layouts too)
-PREFIX = {"figure1": "fig1-", "figure2": "fig2-", "horizon1000": "h1000-", "olbo-block-cg": "abl-"}
+PREFIX = {"figure1": "fig1-", "figure2": "fig2-", "horizon1000": "h1000-",
+          "olbo-block-cg": "abl-halfcheetah-olbo-block-cg", "obs-bound": "abl-halfcheetah-l1-obs-bound"}
 # runs of other figures drawn in a figure's plots as its reference (the ablation against Figure 1's curves)
 REFERENCE = {"olbo-block-cg": ("fig1-halfcheetah-mb-trpo", "fig1-halfcheetah-olbo")}
 

@@ -80,6 +80,12 @@ def test_every_job_of_every_figure_is_a_valid_paper_config(tmp_path, monkeypatch
     assert len(configs) == sum(map(len, figures.FIGURES.values()))
     ablation = configs["abl-halfcheetah-olbo-block-cg"]
     assert ablation.olbo_block_cg and ablation.olbo_model_kl_weight == (1.0, 100.0) and ablation.sweep_size == 4
+    bound = configs["abl-halfcheetah-l1-obs-bound"]
+    assert bound.imagine_obs_bound == (0.0, 10.0) and bound.algo == "l1-mb-trpo" and bound.sweep_size == 6
+    # no figure's runs are globbed into another's by its prefix
+    names = [name for jobs in figures.FIGURES.values() for name, *_ in jobs]
+    for figure, prefix in figures.PREFIX.items():
+        assert {n for n in names if n.startswith(prefix)} == {name for name, *_ in figures.FIGURES[figure]}
 
 
 def test_report_draws_a_figures_reference_runs_in_its_plot_only(tmp_path, monkeypatch):
