@@ -7,7 +7,8 @@
 Writes ``OUT/sac.jsonl``, one JSON line per evaluation (``env_steps``; ``eval_return``, brax's mean
 undiscounted return of one episode on each of 128 eval envs, stochastic policy as brax's default;
 ``wall_s`` since the run began, before the env is built, so compilation is included; ``card``, the JAX
-device kind; ``seed``), and prints a table at the end.
+device kind; ``seed``; ``concurrent``, how many SAC processes shared the device, ``--concurrent``, so that
+a wall time measured beside others is not read as one run's alone), and prints a table at the end.
 
 Hyperparameters. Brax's training colab publishes SAC configs for Hopper and Walker2d only (its
 HalfCheetah entry is PPO). We take the SAC Hopper shape (learning rate 6e-4, 128 envs, batch 512, 64
@@ -156,7 +157,7 @@ def train(cfg: dict, seed: int, on_eval) -> None:
     )
 
 
-def run(out: Path, cfg: dict, seed: int) -> list[dict]:
+def run(out: Path, cfg: dict, seed: int, concurrent: int = 1) -> list[dict]:
     """Trains, appending one row per evaluation to ``out/sac.jsonl`` as it comes; returns the rows."""
     out.mkdir(parents=True, exist_ok=True)
     path = out / "sac.jsonl"
@@ -172,6 +173,7 @@ def run(out: Path, cfg: dict, seed: int) -> list[dict]:
             wall_s=round(time.perf_counter() - start, 3),
             card=card,
             seed=seed,
+            concurrent=concurrent,
         )
         rows.append(row)
         with path.open("a") as f:
@@ -194,15 +196,19 @@ def main(argv=None) -> list[dict]:
     p.add_argument("--out", type=Path, required=True, help="folder for sac.jsonl")
     p.add_argument("--num-timesteps", type=int, default=None, help=f"env steps (default {FULL['num_timesteps']})")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--concurrent", type=int, default=1, metavar="N",
+                   help="how many SAC processes share the device (recorded in each row, for reading wall_s)")
     p.add_argument("--small", action="store_true", help="CPU-sized: 512 env steps, 8 envs, episodes of 50")
     args = p.parse_args(argv)
+    if args.concurrent < 1:
+        p.error(f"--concurrent must be at least 1, got {args.concurrent}")
     cfg = dict(SMALL if args.small else FULL)
     if args.num_timesteps is not None:
         cfg["num_timesteps"] = args.num_timesteps
     card = jax.devices()[0].device_kind
     print(f"brax SAC on olbo_jax halfcheetah: {card} ({jax.default_backend()}), jax {jax.__version__}, seed {args.seed}")
     print(f"expected evaluations at env steps {eval_points(cfg)}", flush=True)
-    rows = run(args.out, cfg, args.seed)
+    rows = run(args.out, cfg, args.seed, concurrent=args.concurrent)
     print_table(rows)
     return rows
 

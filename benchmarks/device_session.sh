@@ -37,9 +37,17 @@ while [ $# -gt 0 ]; do
                --preset paper --stages 7 --out "/tmp/$name" $opt > "/tmp/r200k/$name.log" 2>&1
              echo "rc $? wall $(python3 -c "import time; print(round(time.time() - $t0, 1))") s" >> "/tmp/r200k/$name.log"
              cp "/tmp/$name/metrics.jsonl" "/tmp/r200k/$name-metrics.jsonl" 2>/dev/null; tail -3 "/tmp/r200k/$name.log"; shift 3 ;;
-    sac) # the peer of experiments' horizon1000 job, same card and sitting; its sac.jsonl lands beside the runs
-         timeout --foreground -k 20 -s TERM "$2" python3 -m benchmarks.brax_sac --out "/tmp/olbo-runs/sac-seed$3" --seed "$3" \
-           > "/tmp/r200k/sac-seed$3.log" 2>&1; echo "rc $?" >> "/tmp/r200k/sac-seed$3.log"; tail -5 "/tmp/r200k/sac-seed$3.log"; shift 3 ;;
+    sac) # the peer of experiments' horizon1000 job, same card and sitting; its sac.jsonl lands beside the runs.
+         # $3: a seed, or seeds (0,1,2) trained at once, each its own process on the one GPU with a fifth of
+         # its memory (brax's SAC is one seed a program; its small nets leave the card mostly idle). Their
+         # rows say how many ran at once, so a wall time measured beside others is never read as one alone's
+         seeds=${3//,/ }; n=$(echo $seeds | wc -w); pids=
+         for s in $seeds; do
+           ( [ "$n" -gt 1 ] && export XLA_PYTHON_CLIENT_MEM_FRACTION=0.2
+             timeout --foreground -k 20 -s TERM "$2" python3 -m benchmarks.brax_sac --out "/tmp/olbo-runs/sac-seed$s" --seed "$s" \
+               --concurrent "$n" > "/tmp/r200k/sac-seed$s.log" 2>&1; echo "rc $?" >> "/tmp/r200k/sac-seed$s.log" ) & pids="$pids $!"
+         done
+         wait $pids; for s in $seeds; do tail -3 "/tmp/r200k/sac-seed$s.log"; done; shift 3 ;;
     *) echo "device_session: unknown command $1" >&2; exit 2 ;;
   esac
 done

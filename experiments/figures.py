@@ -35,7 +35,9 @@ FIGURES = {
         (f"fig1-{env}-mf-trpo", env, "mf-trpo", 5, stages, {}),
     )],
     "figure2": [("fig2-noisy-l1-dg", "noisy-halfcheetah", "l1-mb-trpo", 4, 47, {"dg_coef": (0.0, 1e-3)})],
-    "horizon1000": [(f"h1000-{algo}", "halfcheetah", algo, 4, 7, {"episode_length": 1000, "episodes_per_stage": 30,
+    # 25 episodes of 1000 steps a stage (the paper's HalfCheetah stage is 30k steps), so that the stages end
+    # at 50k, 100k and 200k steps, where the comparison with Brax SAC is read; 8 stages reach 200k
+    "horizon1000": [(f"h1000-{algo}", "halfcheetah", algo, 4, 8, {"episode_length": 1000, "episodes_per_stage": 25,
                                                                  "imagine_horizon": 200})
                     for algo in ("l1-mb-trpo", "olbo")],
     # not a figure of the paper: OLBO's joint step with one CG per block (policy, model) instead of one shared
@@ -127,6 +129,87 @@ def job_summaries(run_dir: Path, curves: dict | None = None) -> list[dict]:
     return out
 
 
+# the peer of the horizon1000 figure: benchmarks/brax_sac.py's runs, one folder per seed under --root
+SAC_PREFIX = "sac-seed"
+SAC_LABEL = "brax-sac (halfcheetah)"
+# where the horizon1000 comparison is read: return and wall time at these real env steps
+COMPARE_AT = (50_000, 100_000, 200_000)
+
+
+def sac_curve(root: Path) -> dict[str, tuple[np.ndarray, np.ndarray, np.ndarray, int]]:
+    """``{SAC_LABEL: (env_steps [K], mean [K], std [K], seeds)}`` of the ``sac-seed*/sac.jsonl`` under
+    ``root`` (empty without them), over the evaluations every seed has reached; plus, under
+    ``SAC_LABEL + " wall"``, each evaluation's wall seconds (mean over seeds) in the mean's place."""
+    runs = []
+    for path in sorted(root.glob(f"{SAC_PREFIX}*/sac.jsonl")):
+        rows = [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
+        if rows:
+            runs.append(rows)
+    if not runs:
+        return {}
+    k = min(map(len, runs))
+    steps = np.array([np.mean([r[i]["env_steps"] for r in runs]) for i in range(k)])
+    ret = np.array([[r[i]["eval_return"] for r in runs] for i in range(k)])
+    wall = np.array([[r[i]["wall_s"] for r in runs] for i in range(k)])
+    return {SAC_LABEL: (steps, ret.mean(1), ret.std(1), len(runs)),
+            SAC_LABEL + " wall": (steps, wall.mean(1), wall.std(1), len(runs))}
+
+
+def horizon_comparison(root: Path) -> list[dict]:
+    """Per curve of the horizon1000 jobs and Brax SAC: the return (mean, std over seeds) and wall seconds at
+    the evaluation nearest each of :data:`COMPARE_AT` steps, with that evaluation's steps.
+
+    A model-based job's wall time is its first run's stage times summed to that stage (the whole job,
+    compile included: its runs share one program); SAC's is ``wall_s`` of that evaluation, mean over
+    seeds, from before its env is built. ``concurrent`` is the most SAC processes that shared the device.
+    """
+    out = []
+    for run_dir in sorted(root.glob(f"{PREFIX['horizon1000']}*")):
+        if not (run_dir / "metrics.jsonl").exists():
+            continue
+        from olbo_jax import plot, runlog
+
+        rows = runlog.read_metrics(run_dir / runlog.METRICS_FILE)
+        first = min(r["run"] for r in rows)
+        walls = np.cumsum([r["time_stage"] for r in sorted(rows, key=lambda r: r["stage"]) if r["run"] == first])
+        card = json.loads((run_dir / runlog.CONFIG_FILE).read_text()).get("device_kind", "?")
+        for label, (x, mean, std, n) in plot.curves([run_dir]).items():
+            out.append(_compare(label, x, mean, std, n, walls[: len(x)], card, 1))
+    sac = sac_curve(root)
+    if sac:
+        x, mean, std, n = sac[SAC_LABEL]
+        rows = [json.loads(line) for p in root.glob(f"{SAC_PREFIX}*/sac.jsonl") for line in p.read_text().splitlines() if line.strip()]
+        out.append(_compare(SAC_LABEL, x, mean, std, n, sac[SAC_LABEL + " wall"][1], rows[0].get("card", "?"),
+                            max(r.get("concurrent", 1) for r in rows)))
+    return out
+
+
+def _compare(label, x, mean, std, n, walls, card, concurrent) -> dict:
+    at = []
+    for target in COMPARE_AT:
+        i = int(np.argmin(np.abs(np.asarray(x) - target))) if len(x) else None
+        ok = i is not None and abs(x[i] - target) <= 0.1 * target  # no evaluation near it: not reached yet
+        at.append({"target": target, "env_steps": int(x[i]) if ok else None, "return": (float(mean[i]), float(std[i])) if ok else None,
+                   "wall_s": float(walls[i]) if ok and i < len(walls) else None})
+    return {"curve": label, "seeds": n, "card": card, "concurrent": concurrent, "at": at}
+
+
+def _compare_table(rows: list[dict]) -> str:
+    head = "| method | seeds | " + " | ".join(f"return at {t // 1000}k (wall s)" for t in COMPARE_AT) + " | card |"
+    lines = [head, "|" + "---|" * (3 + len(COMPARE_AT))]
+    for r in rows:
+        cells = []
+        for a in r["at"]:
+            if a["return"] is None:
+                cells.append("not reached")
+                continue
+            steps = "" if a["env_steps"] == a["target"] else f" at {a['env_steps']:,}"
+            cells.append(f"{a['return'][0]:.1f} +- {a['return'][1]:.1f}{steps} ({a['wall_s']:.0f})")
+        card = r["card"] + (f", {r['concurrent']} seeds at once" if r["concurrent"] > 1 else "")
+        lines.append(f"| {r['curve']} | {r['seeds']} | " + " | ".join(cells) + f" | {card} |")
+    return "\n".join(lines) + "\n"
+
+
 def _row(j: dict) -> str:
     def pm(v):
         return f"{v[0]:.1f} +- {v[1]:.1f}" if v else "-"
@@ -154,9 +237,10 @@ def report(root: Path, results: Path) -> list[dict]:
         for d in dirs:
             by_env.setdefault(json.loads((d / "config.json").read_text())["config"]["env"], []).append(d)
         refs = [root / r for r in REFERENCE.get(figure, ()) if (root / r / "metrics.jsonl").exists()]
+        extra = {k: v for k, v in sac_curve(root).items() if k == SAC_LABEL} if figure == "horizon1000" else {}
         for env, env_dirs in by_env.items():
             env_refs = [r for r in refs if json.loads((r / "config.json").read_text())["config"]["env"] == env]
-            plot.plot_runs(env_dirs + env_refs, output=results / f"{figure}-{env}.png")
+            plot.plot_runs(env_dirs + env_refs, output=results / f"{figure}-{env}.png", extra=extra)
         with open(results / f"{figure}.csv", "w", newline="") as f:
             w = csv.writer(f)
             w.writerow(["job", "curve", "env_steps", "mean_eval_return", "std_eval_return", "seeds"])
@@ -168,6 +252,10 @@ def report(root: Path, results: Path) -> list[dict]:
             for summary in job_summaries(d, curves[d]):
                 summaries.append(dict(summary, figure=figure))
                 table.append(_row(summaries[-1]))
+    compare = horizon_comparison(root)
+    if compare:
+        (results / "horizon1000.md").write_text(_compare_table(compare))
+        print(_compare_table(compare))
     (results / "table.md").write_text("\n".join(table) + "\n")
     (results / "summary.json").write_text(json.dumps(summaries, indent=1) + "\n")
     print("\n".join(table))

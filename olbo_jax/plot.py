@@ -68,8 +68,10 @@ def _label(row: dict, config: dict, swept: list[str]) -> str:
     return f"{algo} ({config['env']})" + (f" {hp}" if hp else "")
 
 
-def plot_runs(dirs: Sequence[Path], *, output: Path | None = None, metric: str = "eval_return") -> Path:
-    """Draws every curve of ``dirs`` in one PNG; returns its path."""
+def plot_runs(dirs: Sequence[Path], *, output: Path | None = None, metric: str = "eval_return",
+              extra: dict | None = None) -> Path:
+    """Draws every curve of ``dirs``, and ``extra``'s (``label -> (x, mean, std, seeds)``, curves from
+    elsewhere, e.g. a peer's), in one PNG; returns its path."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -79,7 +81,7 @@ def plot_runs(dirs: Sequence[Path], *, output: Path | None = None, metric: str =
     output = Path(output) if output is not None else dirs[0] / "learning_curve.png"
     fig, ax = plt.subplots(figsize=(7, 4.5))
     drawn = 0
-    for label, (x, mean, std, n) in curves(dirs, metric).items():
+    for label, (x, mean, std, n) in {**curves(dirs, metric), **(extra or {})}.items():
         if len(x) == 0:
             continue
         (line,) = ax.plot(x, mean, label=f"{label}, {n} seed{'s' if n > 1 else ''}")

@@ -109,10 +109,53 @@ def test_report_draws_a_figures_reference_runs_in_its_plot_only(tmp_path, monkey
     fake_run("fig1-swimmer-olbo", "swimmer", "olbo")
     drawn = {}
     real_plot = plot.plot_runs
-    monkeypatch.setattr(plot, "plot_runs", lambda dirs, output: drawn.setdefault(output.name, [d.name for d in dirs]) and real_plot(dirs, output=output))
+    monkeypatch.setattr(plot, "plot_runs", lambda dirs, output, **kw: drawn.setdefault(output.name, [d.name for d in dirs]) and real_plot(dirs, output=output, **kw))
     summaries = figures.report(tmp_path / "runs", tmp_path / "results")
     assert drawn["olbo-block-cg-halfcheetah.png"] == ["abl-halfcheetah-olbo-block-cg", "fig1-halfcheetah-olbo"]
     assert drawn["figure1-swimmer.png"] == ["fig1-swimmer-olbo"]
     ablation = [s for s in summaries if s["figure"] == "olbo-block-cg"]
     assert len(ablation) == 2 and {s["job"] for s in ablation} == {"abl-halfcheetah-olbo-block-cg"}
     assert (tmp_path / "results" / "olbo-block-cg-halfcheetah.png").stat().st_size > 0
+
+
+def test_horizon_comparison_reads_mb_and_sac_at_50k_100k_200k(tmp_path):
+    """Made-up curves, worked out by hand: the model-based job's stages end at 25k steps each, SAC's
+    evaluations land near, not on, the targets; an unreached target says so."""
+    import json
+
+    from olbo_jax import config as cfg
+
+    root = tmp_path / "runs"
+    config = cfg.make_config("halfcheetah", "l1-mb-trpo", "smoke", seeds=(0, 1))
+    d = root / "h1000-l1-mb-trpo"
+    d.mkdir(parents=True)
+    (d / "config.json").write_text(json.dumps({"config": config.to_json(), "sweepable": list(cfg.SWEEPABLE), "device_kind": "cardX"}))
+    # 4 stages of 25k steps, 10 s each: returns 10k + 2 seed, so at stage k the mean is 10k + 1, std 1
+    rows = [{**r, "stage": k, "env_steps": 25_000 * (k + 1), "eval_return": 10.0 * k + 2 * r["seed"], "time_stage": 10.0}
+            for k in range(4) for r in cfg.sweep_runs(config)]
+    (d / "metrics.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))
+    for seed in (0, 1):
+        s = root / f"sac-seed{seed}"
+        s.mkdir()
+        evals = [(0, 0.0), (48_640, 100.0 + seed), (99_200, 200.0 + 3 * seed), (150_000, 300.0)]
+        s.joinpath("sac.jsonl").write_text("".join(json.dumps(
+            {"env_steps": x, "eval_return": v, "wall_s": 5.0 * i + seed, "card": "cardX", "seed": seed, "concurrent": 2}) + "\n"
+            for i, (x, v) in enumerate(evals)))
+    mb, sac = figures.horizon_comparison(root)
+    assert mb["curve"] == "l1-mb-trpo (halfcheetah)" and mb["seeds"] == 2 and mb["card"] == "cardX"
+    at50, at100, at200 = mb["at"]
+    assert (at50["env_steps"], at50["return"], at50["wall_s"]) == (50_000, (11.0, 1.0), 20.0)
+    assert (at100["env_steps"], at100["return"], at100["wall_s"]) == (100_000, (31.0, 1.0), 40.0)
+    assert at200["return"] is None  # its last stage ends at 100k
+    assert sac["curve"] == figures.SAC_LABEL and sac["seeds"] == 2 and sac["concurrent"] == 2
+    s50, s100, s200 = sac["at"]
+    assert (s50["env_steps"], s50["return"], s50["wall_s"]) == (48_640, (100.5, 0.5), 5.5)
+    assert (s100["env_steps"], s100["return"], s100["wall_s"]) == (99_200, (201.5, 1.5), 10.5)
+    assert s200["return"] is None  # 150k is no evaluation at 200k
+    table = figures._compare_table([mb, sac])
+    assert "100.5 +- 0.5 at 48,640 (6)" in table and "11.0 +- 1.0 (20)" in table and "2 seeds at once" in table
+    assert table.count("not reached") == 2
+    # the report draws SAC in the horizon1000 plot and writes the comparison
+    figures.report(root, tmp_path / "results")
+    assert "brax-sac" in (tmp_path / "results" / "horizon1000.md").read_text()
+    assert (tmp_path / "results" / "horizon1000-halfcheetah.png").stat().st_size > 0
