@@ -15,7 +15,7 @@ if str(ROOT) not in sys.path:  # `benchmarks` is a top-level folder, not part of
 def test_small_run_logs_evaluations(tmp_path):
     from benchmarks import brax_sac  # imported here: it shims jax and brax for the whole process
 
-    returned = brax_sac.main(["--out", str(tmp_path), "--small", "--seed", "3"])
+    returned = brax_sac.main(["--out", str(tmp_path), "--small", "--seed", "3", "--concurrent", "2"])
     rows = [json.loads(line) for line in (tmp_path / "sac.jsonl").read_text().splitlines()]
     assert rows == returned
     assert len(rows) == brax_sac.SMALL["num_evals"]
@@ -23,7 +23,7 @@ def test_small_run_logs_evaluations(tmp_path):
     assert steps == brax_sac.eval_points(brax_sac.SMALL)
     assert steps == sorted(set(steps)) and steps[-1] >= brax_sac.SMALL["num_timesteps"]
     for r in rows:
-        assert set(r) == {"env_steps", "eval_return", "wall_s", "card", "seed"}
-        assert math.isfinite(r["eval_return"]) and r["seed"] == 3 and r["card"]
+        assert set(r) == {"env_steps", "eval_return", "wall_s", "card", "seed", "concurrent"}
+        assert math.isfinite(r["eval_return"]) and r["seed"] == 3 and r["card"] and r["concurrent"] == 2
     walls = [r["wall_s"] for r in rows]
     assert walls == sorted(walls) and walls[0] > 0
