@@ -7,7 +7,7 @@
 Writes ``OUT/sac.jsonl``, one JSON line per evaluation (``env_steps``; ``eval_return``, brax's mean
 undiscounted return of one episode on each of 128 eval envs, stochastic policy as brax's default;
 ``wall_s`` since the run began, before the env is built, so compilation is included; ``card``, the JAX
-device kind; ``seed``; ``concurrent``, how many SAC processes shared the device, ``--concurrent``, so that
+device kind; ``seed``; ``concurrent``, how many processes shared the device, ``--concurrent``, so that
 a wall time measured beside others is not read as one run's alone), and prints a table at the end.
 
 Hyperparameters. Brax's training colab publishes SAC configs for Hopper and Walker2d only (its
@@ -197,7 +197,7 @@ def main(argv=None) -> list[dict]:
     p.add_argument("--num-timesteps", type=int, default=None, help=f"env steps (default {FULL['num_timesteps']})")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--concurrent", type=int, default=1, metavar="N",
-                   help="how many SAC processes share the device (recorded in each row, for reading wall_s)")
+                   help="how many processes share the device, this one included (recorded in each row, for reading wall_s)")
     p.add_argument("--small", action="store_true", help="CPU-sized: 512 env steps, 8 envs, episodes of 50")
     args = p.parse_args(argv)
     if args.concurrent < 1:

@@ -161,7 +161,7 @@ def horizon_comparison(root: Path) -> list[dict]:
 
     A model-based job's wall time is its first run's stage times summed to that stage (the whole job,
     compile included: its runs share one program); SAC's is ``wall_s`` of that evaluation, mean over
-    seeds, from before its env is built. ``concurrent`` is the most SAC processes that shared the device.
+    seeds, from before its env is built. ``concurrent`` is the most processes that shared the device.
     """
     out = []
     for run_dir in sorted(root.glob(f"{PREFIX['horizon1000']}*")):
@@ -205,7 +205,7 @@ def _compare_table(rows: list[dict]) -> str:
                 continue
             steps = "" if a["env_steps"] == a["target"] else f" at {a['env_steps']:,}"
             cells.append(f"{a['return'][0]:.1f} +- {a['return'][1]:.1f}{steps} ({a['wall_s']:.0f})")
-        card = r["card"] + (f", {r['concurrent']} seeds at once" if r["concurrent"] > 1 else "")
+        card = r["card"] + (f", {r['concurrent']} processes sharing it" if r["concurrent"] > 1 else "")
         lines.append(f"| {r['curve']} | {r['seeds']} | " + " | ".join(cells) + f" | {card} |")
     return "\n".join(lines) + "\n"
 

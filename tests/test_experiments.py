@@ -153,7 +153,7 @@ def test_horizon_comparison_reads_mb_and_sac_at_50k_100k_200k(tmp_path):
     assert (s100["env_steps"], s100["return"], s100["wall_s"]) == (99_200, (201.5, 1.5), 10.5)
     assert s200["return"] is None  # 150k is no evaluation at 200k
     table = figures._compare_table([mb, sac])
-    assert "100.5 +- 0.5 at 48,640 (6)" in table and "11.0 +- 1.0 (20)" in table and "2 seeds at once" in table
+    assert "100.5 +- 0.5 at 48,640 (6)" in table and "11.0 +- 1.0 (20)" in table and "2 processes sharing it" in table
     assert table.count("not reached") == 2
     # the report draws SAC in the horizon1000 plot and writes the comparison
     figures.report(root, tmp_path / "results")
