@@ -92,6 +92,16 @@ def run(figure: str, root: Path, budget: float, fraction: float = 1.0, jobs: tup
 REACH = {"halfcheetah": 300.0, "swimmer": 30.0, "noisy-halfcheetah": 200.0}
 
 
+def _job_walls(run_dir: Path) -> np.ndarray:
+    """A job's wall seconds at the end of each stage ``[K]``: its first run's stage times summed (every run
+    of a job shares one program, so one run's times are the job's; the first stage's compile included)."""
+    from olbo_jax import runlog
+
+    rows = runlog.read_metrics(run_dir / runlog.METRICS_FILE)
+    first = min(r["run"] for r in rows)
+    return np.cumsum([r["time_stage"] for r in sorted(rows, key=lambda r: r["stage"]) if r["run"] == first])
+
+
 def job_summaries(run_dir: Path, curves: dict | None = None) -> list[dict]:
     """Per curve of a job: final and best mean return (+- std over seeds), steps and wall seconds to reach
     :data:`REACH`.
@@ -105,9 +115,7 @@ def job_summaries(run_dir: Path, curves: dict | None = None) -> list[dict]:
 
     meta = json.loads((run_dir / runlog.CONFIG_FILE).read_text())
     env = meta["config"]["env"]
-    rows = runlog.read_metrics(run_dir / runlog.METRICS_FILE)
-    first = min(r["run"] for r in rows)
-    walls = np.cumsum([r["time_stage"] for r in sorted(rows, key=lambda r: r["stage"]) if r["run"] == first])
+    walls = _job_walls(run_dir)
     reach = REACH.get(env, float("inf"))
     out = []
     for label, (x, mean, std, n) in (plot.curves([run_dir]) if curves is None else curves).items():
@@ -163,15 +171,13 @@ def horizon_comparison(root: Path) -> list[dict]:
     compile included: its runs share one program); SAC's is ``wall_s`` of that evaluation, mean over
     seeds, from before its env is built. ``concurrent`` is the most processes that shared the device.
     """
+    from olbo_jax import plot, runlog
+
     out = []
     for run_dir in sorted(root.glob(f"{PREFIX['horizon1000']}*")):
         if not (run_dir / "metrics.jsonl").exists():
             continue
-        from olbo_jax import plot, runlog
-
-        rows = runlog.read_metrics(run_dir / runlog.METRICS_FILE)
-        first = min(r["run"] for r in rows)
-        walls = np.cumsum([r["time_stage"] for r in sorted(rows, key=lambda r: r["stage"]) if r["run"] == first])
+        walls = _job_walls(run_dir)
         card = json.loads((run_dir / runlog.CONFIG_FILE).read_text()).get("device_kind", "?")
         for label, (x, mean, std, n) in plot.curves([run_dir]).items():
             out.append(_compare(label, x, mean, std, n, walls[: len(x)], card, 1))
