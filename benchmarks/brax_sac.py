@@ -195,6 +195,9 @@ def main(argv=None) -> list[dict]:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--out", type=Path, required=True, help="folder for sac.jsonl")
     p.add_argument("--num-timesteps", type=int, default=None, help=f"env steps (default {FULL['num_timesteps']})")
+    p.add_argument("--num-evals", type=int, default=None, metavar="N",
+                   help=f"evaluations, the first at step 0 (default {FULL['num_evals']}); each is a 1000-step unroll, "
+                        "on a GPU about as long as a tenth of training, so fewer leave more of a call to training")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--concurrent", type=int, default=1, metavar="N",
                    help="how many processes share the device, this one included (recorded in each row, for reading wall_s)")
@@ -202,9 +205,13 @@ def main(argv=None) -> list[dict]:
     args = p.parse_args(argv)
     if args.concurrent < 1:
         p.error(f"--concurrent must be at least 1, got {args.concurrent}")
+    if args.num_evals is not None and args.num_evals < 2:
+        p.error(f"--num-evals must be at least 2, got {args.num_evals}")
     cfg = dict(SMALL if args.small else FULL)
     if args.num_timesteps is not None:
         cfg["num_timesteps"] = args.num_timesteps
+    if args.num_evals is not None:
+        cfg["num_evals"] = args.num_evals
     card = jax.devices()[0].device_kind
     print(f"brax SAC on olbo_jax halfcheetah: {card} ({jax.default_backend()}), jax {jax.__version__}, seed {args.seed}")
     print(f"expected evaluations at env steps {eval_points(cfg)}", flush=True)

@@ -8,6 +8,7 @@
 #                                                                        # (FIGURE/JOB,JOB: those jobs only)
 #   bash benchmarks/device_session.sh run200k SECONDS OPT,OPT|-            # the 200k-step L1 run, timed
 #   bash benchmarks/device_session.sh sac SECONDS SEED                   # Brax SAC peer (benchmarks.brax_sac)
+#                                                                        # (SAC_FLAGS="--num-evals 11": its options)
 #
 # The suite's rows collect in /tmp/suite/throughput.jsonl, so a later call on the still-warm machine
 # runs only the sections still missing. Several commands may follow each other in one call ("suite 400 1,5,6 figure figure1 0.3 150"). Figure runs
@@ -45,7 +46,7 @@ while [ $# -gt 0 ]; do
          for s in $seeds; do
            ( [ "$n" -gt 1 ] && export XLA_PYTHON_CLIENT_MEM_FRACTION=0.2
              timeout --foreground -k 20 -s TERM "$2" python3 -m benchmarks.brax_sac --out "/tmp/olbo-runs/sac-seed$s" --seed "$s" \
-               --concurrent "$n" > "/tmp/r200k/sac-seed$s.log" 2>&1; echo "rc $?" >> "/tmp/r200k/sac-seed$s.log" ) & pids="$pids $!"
+               --concurrent "$n" ${SAC_FLAGS:-} > "/tmp/r200k/sac-seed$s.log" 2>&1; echo "rc $?" >> "/tmp/r200k/sac-seed$s.log" ) & pids="$pids $!"
          done
          wait $pids; for s in $seeds; do tail -3 "/tmp/r200k/sac-seed$s.log"; done; shift 3 ;;
     *) echo "device_session: unknown command $1" >&2; exit 2 ;;

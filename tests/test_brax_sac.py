@@ -27,3 +27,18 @@ def test_small_run_logs_evaluations(tmp_path):
         assert math.isfinite(r["eval_return"]) and r["seed"] == 3 and r["card"] and r["concurrent"] == 2
     walls = [r["wall_s"] for r in rows]
     assert walls == sorted(walls) and walls[0] > 0
+
+
+def test_num_evals_sets_the_evaluation_points(capsys):
+    import pytest
+
+    from benchmarks import brax_sac
+
+    with pytest.raises(SystemExit) as e:
+        brax_sac.main(["--out", "unused", "--small", "--num-evals", "1"])
+    assert e.value.code == 2 and "--num-evals must be at least 2" in capsys.readouterr().err
+    # the GPU sitting's 11 evaluations put one within 10 % of each step the horizon1000 comparison reads
+    points = brax_sac.eval_points(dict(brax_sac.FULL, num_evals=11))
+    assert len(points) == 11
+    for target in (50_000, 100_000, 200_000):
+        assert min(abs(p - target) for p in points) <= 0.1 * target
