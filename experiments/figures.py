@@ -125,6 +125,7 @@ def job_summaries(run_dir: Path, curves: dict | None = None) -> list[dict]:
         best = int(np.argmax(mean))
         out.append({
             "job": run_dir.name, "env": env, "algo": label.split(" (")[0], "label": label, "seeds": n,
+            "episode_length": meta["config"]["episode_length"],
             "curve": label.replace(f" ({env})", "", 1),  # the algorithm and its swept hyperparameters
             "card": meta.get("device_kind", meta.get("devices", ["?"])[0]),
             "env_steps": int(x[-1]), "stages": min(len(x), len(walls)),
@@ -222,7 +223,9 @@ def _row(j: dict) -> str:
 
     reach = f"{j['steps_to_reach']:,} ({j['wall_to_reach_s']:.0f} s)" if j["steps_to_reach"] is not None else "not reached"
     best = f"{pm(j['best'])} at {j['best'][2]:,}" if j["best"] else "-"
-    return (f"| {j['env']} | {j['curve']} | {j['seeds']} | {j['env_steps']:,} | {pm(j['final'])} | {best} | "
+    # the paper's episodes are 200 steps; a row of other episodes says so (horizon1000's are 1000)
+    env = j["env"] if j["episode_length"] == 200 else f"{j['env']}, {j['episode_length']}-step episodes"
+    return (f"| {env} | {j['curve']} | {j['seeds']} | {j['env_steps']:,} | {pm(j['final'])} | {best} | "
             f"{j['reach']:g}: {reach} | {j['wall_s']:.0f} | {j['card']} |")
 
 
