@@ -218,13 +218,16 @@ def _compare_table(rows: list[dict]) -> str:
 
 
 def _row(j: dict) -> str:
+    from olbo_jax import config
+
     def pm(v):
         return f"{v[0]:.1f} +- {v[1]:.1f}" if v else "-"
 
     reach = f"{j['steps_to_reach']:,} ({j['wall_to_reach_s']:.0f} s)" if j["steps_to_reach"] is not None else "not reached"
     best = f"{pm(j['best'])} at {j['best'][2]:,}" if j["best"] else "-"
-    # the paper's episodes are 200 steps; a row of other episodes says so (horizon1000's are 1000)
-    env = j["env"] if j["episode_length"] == 200 else f"{j['env']}, {j['episode_length']}-step episodes"
+    # a row whose episodes are not the paper preset's (200 steps) says so: horizon1000's are 1000
+    paper = config.make_config(j["env"], j["algo"], "paper").episode_length
+    env = j["env"] if j["episode_length"] == paper else f"{j['env']}, {j['episode_length']}-step episodes"
     return (f"| {env} | {j['curve']} | {j['seeds']} | {j['env_steps']:,} | {pm(j['final'])} | {best} | "
             f"{j['reach']:g}: {reach} | {j['wall_s']:.0f} | {j['card']} |")
 

@@ -159,6 +159,6 @@ def test_horizon_comparison_reads_mb_and_sac_at_50k_100k_200k(tmp_path):
     figures.report(root, tmp_path / "results")
     assert "brax-sac" in (tmp_path / "results" / "horizon1000.md").read_text()
     assert (tmp_path / "results" / "horizon1000-halfcheetah.png").stat().st_size > 0
-    # its table row names the episodes, which are not the paper's 200 steps
-    assert config.episode_length != 200
+    # its table row names the episodes, which are not the paper preset's
+    assert config.episode_length != cfg.make_config("halfcheetah", "l1-mb-trpo", "paper").episode_length
     assert f"| halfcheetah, {config.episode_length}-step episodes | l1-mb-trpo |" in (tmp_path / "results" / "table.md").read_text()
