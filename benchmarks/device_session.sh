@@ -14,6 +14,8 @@
 # runs only the sections still missing. Several commands may follow each other in one call ("suite 400 1,5,6 figure figure1 0.3 150"). Figure runs
 # live in /tmp/olbo-runs, which outlives a call while the machine stays warm; each call packs their
 # config.json and metrics.jsonl into $OUT/runs.tgz (checkpoints are too big to come back).
+# SECONDS may be @N: what is left until N seconds after this script started ("sac 400 0,1 figure
+# horizon1000 1.0 @580" gives the figure whatever time the peer leaves of a 580 s call).
 set -u
 # --foreground: the signal goes to Python alone, which stops at a stage boundary; sent to the whole
 # process group it also kills XLA's ptxas mid-compile, and the run dies with a JaxRuntimeError
@@ -26,6 +28,9 @@ pack() { (cd /tmp/olbo-runs && tar czf "$OUT/.runs.tgz" $(find . -name config.js
 (while sleep 60; do pack; done) & packer=$!
 { date -u; python3 --version; nvidia-smi -L; python3 -c "import jax, mujoco; print('jax', jax.__version__, jax.devices(), 'mujoco', mujoco.__version__)"; } 2>&1 | tee -a "$OUT/machine.txt"
 while [ $# -gt 0 ]; do
+  i=2; [ "$1" = figure ] && i=4                     # the position of the command's SECONDS
+  if [ $# -ge $i ] && [ "${!i#@}" != "${!i}" ]; then lim=$(( ${!i#@} - SECONDS )); [ $lim -lt 30 ] && lim=30
+    set -- "${@:1:i-1}" "$lim" "${@:i+1}"; fi
   case "$1" in
     suite) timeout --foreground -k 20 -s INT "$2" python3 -m benchmarks.throughput --out /tmp/suite --resume --budget $(( $2 - 60 )) --sections ${3//,/ } ${SUITE_FLAGS:-} 2>&1 | tail -c 20000 > "$OUT/suite.log"
            cp /tmp/suite/throughput.jsonl "$OUT/"; shift 3 ;;
