@@ -170,7 +170,8 @@ def horizon_comparison(root: Path) -> list[dict]:
 
     A model-based job's wall time is its first run's stage times summed to that stage (the whole job,
     compile included: its runs share one program); SAC's is ``wall_s`` of that evaluation, mean over
-    seeds, from before its env is built. ``concurrent`` is the most processes that shared the device.
+    seeds, from before its env is built. ``concurrent`` is the fewest and most processes that shared the
+    device, over the seeds (``(1, 1)``: each ran alone).
     """
     from olbo_jax import plot, runlog
 
@@ -181,13 +182,13 @@ def horizon_comparison(root: Path) -> list[dict]:
         walls = _job_walls(run_dir)
         card = json.loads((run_dir / runlog.CONFIG_FILE).read_text()).get("device_kind", "?")
         for label, (x, mean, std, n) in plot.curves([run_dir]).items():
-            out.append(_compare(label, x, mean, std, n, walls[: len(x)], card, 1))
+            out.append(_compare(label, x, mean, std, n, walls[: len(x)], card, (1, 1)))
     sac = sac_curve(root)
     if sac:
         x, mean, std, n = sac[SAC_LABEL]
         rows = [json.loads(line) for p in root.glob(f"{SAC_PREFIX}*/sac.jsonl") for line in p.read_text().splitlines() if line.strip()]
         out.append(_compare(SAC_LABEL, x, mean, std, n, sac[SAC_LABEL + " wall"][1], rows[0].get("card", "?"),
-                            max(r.get("concurrent", 1) for r in rows)))
+                            (min(shared := [r.get("concurrent", 1) for r in rows]), max(shared))))
     return out
 
 
@@ -212,7 +213,9 @@ def _compare_table(rows: list[dict]) -> str:
                 continue
             steps = "" if a["env_steps"] == a["target"] else f" at {a['env_steps']:,}"
             cells.append(f"{a['return'][0]:.1f} +- {a['return'][1]:.1f}{steps} ({a['wall_s']:.0f})")
-        card = r["card"] + (f", {r['concurrent']} processes sharing it" if r["concurrent"] > 1 else "")
+        few, most = r["concurrent"]
+        card = r["card"] + ("" if most == 1 else f", {most} processes sharing it" if few == most
+                            else f", {few}-{most} processes sharing it (by seed)")
         lines.append(f"| {r['curve']} | {r['seeds']} | " + " | ".join(cells) + f" | {card} |")
     return "\n".join(lines) + "\n"
 

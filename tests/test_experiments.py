@@ -139,7 +139,7 @@ def test_horizon_comparison_reads_mb_and_sac_at_50k_100k_200k(tmp_path):
         s.mkdir()
         evals = [(0, 0.0), (48_640, 100.0 + seed), (99_200, 200.0 + 3 * seed), (150_000, 300.0)]
         s.joinpath("sac.jsonl").write_text("".join(json.dumps(
-            {"env_steps": x, "eval_return": v, "wall_s": 5.0 * i + seed, "card": "cardX", "seed": seed, "concurrent": 2}) + "\n"
+            {"env_steps": x, "eval_return": v, "wall_s": 5.0 * i + seed, "card": "cardX", "seed": seed, "concurrent": 2 - seed}) + "\n"
             for i, (x, v) in enumerate(evals)))
     mb, sac = figures.horizon_comparison(root)
     assert mb["curve"] == "l1-mb-trpo (halfcheetah)" and mb["seeds"] == 2 and mb["card"] == "cardX"
@@ -147,13 +147,13 @@ def test_horizon_comparison_reads_mb_and_sac_at_50k_100k_200k(tmp_path):
     assert (at50["env_steps"], at50["return"], at50["wall_s"]) == (50_000, (11.0, 1.0), 20.0)
     assert (at100["env_steps"], at100["return"], at100["wall_s"]) == (100_000, (31.0, 1.0), 40.0)
     assert at200["return"] is None  # its last stage ends at 100k
-    assert sac["curve"] == figures.SAC_LABEL and sac["seeds"] == 2 and sac["concurrent"] == 2
+    assert sac["curve"] == figures.SAC_LABEL and sac["seeds"] == 2 and sac["concurrent"] == (1, 2)
     s50, s100, s200 = sac["at"]
     assert (s50["env_steps"], s50["return"], s50["wall_s"]) == (48_640, (100.5, 0.5), 5.5)
     assert (s100["env_steps"], s100["return"], s100["wall_s"]) == (99_200, (201.5, 1.5), 10.5)
     assert s200["return"] is None  # 150k is no evaluation at 200k
     table = figures._compare_table([mb, sac])
-    assert "100.5 +- 0.5 at 48,640 (6)" in table and "11.0 +- 1.0 (20)" in table and "2 processes sharing it" in table
+    assert "100.5 +- 0.5 at 48,640 (6)" in table and "11.0 +- 1.0 (20)" in table and "cardX, 1-2 processes sharing it (by seed) |" in table
     assert table.count("not reached") == 2
     # the report draws SAC in the horizon1000 plot and writes the comparison
     figures.report(root, tmp_path / "results")
