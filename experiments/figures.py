@@ -187,8 +187,9 @@ def horizon_comparison(root: Path) -> list[dict]:
     if sac:
         x, mean, std, n = sac[SAC_LABEL]
         rows = [json.loads(line) for p in root.glob(f"{SAC_PREFIX}*/sac.jsonl") for line in p.read_text().splitlines() if line.strip()]
+        shared = [r.get("concurrent", 1) for r in rows]
         out.append(_compare(SAC_LABEL, x, mean, std, n, sac[SAC_LABEL + " wall"][1], rows[0].get("card", "?"),
-                            (min(shared := [r.get("concurrent", 1) for r in rows]), max(shared))))
+                            (min(shared), max(shared))))
     return out
 
 
@@ -214,8 +215,9 @@ def _compare_table(rows: list[dict]) -> str:
             steps = "" if a["env_steps"] == a["target"] else f" at {a['env_steps']:,}"
             cells.append(f"{a['return'][0]:.1f} +- {a['return'][1]:.1f}{steps} ({a['wall_s']:.0f})")
         few, most = r["concurrent"]
-        card = r["card"] + ("" if most == 1 else f", {most} processes sharing it" if few == most
-                            else f", {few}-{most} processes sharing it (by seed)")
+        card = r["card"]
+        if most > 1:
+            card += f", {most} processes sharing it" if few == most else f", {few}-{most} processes sharing it (by seed)"
         lines.append(f"| {r['curve']} | {r['seeds']} | " + " | ".join(cells) + f" | {card} |")
     return "\n".join(lines) + "\n"
 

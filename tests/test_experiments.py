@@ -155,6 +155,8 @@ def test_horizon_comparison_reads_mb_and_sac_at_50k_100k_200k(tmp_path):
     table = figures._compare_table([mb, sac])
     assert "100.5 +- 0.5 at 48,640 (6)" in table and "11.0 +- 1.0 (20)" in table and "cardX, 1-2 processes sharing it (by seed) |" in table
     assert table.count("not reached") == 2
+    assert "| cardX |" in table  # the model-based job ran alone
+    assert "| cardX, 2 processes sharing it |" in figures._compare_table([dict(sac, concurrent=(2, 2))])
     # the report draws SAC in the horizon1000 plot and writes the comparison
     figures.report(root, tmp_path / "results")
     assert "brax-sac" in (tmp_path / "results" / "horizon1000.md").read_text()
