@@ -265,6 +265,9 @@ def report(root: Path, results: Path) -> list[dict]:
                 for label, (x, mean, std, n) in curves[d].items():
                     for xi, mi, si in zip(x, mean, std):
                         w.writerow([d.name, label, int(xi), f"{mi:.4f}", f"{si:.4f}", n])
+            for label, (x, mean, std, n) in extra.items():  # the peer's curve, its seeds' folders as job
+                for xi, mi, si in zip(x, mean, std):
+                    w.writerow([f"{SAC_PREFIX}*", label, int(xi), f"{mi:.4f}", f"{si:.4f}", n])
         for d in dirs:
             for summary in job_summaries(d, curves[d]):
                 summaries.append(dict(summary, figure=figure))

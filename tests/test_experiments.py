@@ -161,6 +161,10 @@ def test_horizon_comparison_reads_mb_and_sac_at_50k_100k_200k(tmp_path):
     figures.report(root, tmp_path / "results")
     assert "brax-sac" in (tmp_path / "results" / "horizon1000.md").read_text()
     assert (tmp_path / "results" / "horizon1000-halfcheetah.png").stat().st_size > 0
+    # and SAC's curve into the figure's CSV beside the model-based one: mean and std over its seeds
+    csv_rows = (tmp_path / "results" / "horizon1000.csv").read_text().splitlines()
+    assert f"sac-seed*,{figures.SAC_LABEL},48640,100.5000,0.5000,2" in csv_rows
+    assert sum(r.startswith("h1000-l1-mb-trpo,") for r in csv_rows) == 4
     # its table row names the episodes, which are not the paper preset's
     assert config.episode_length != cfg.make_config("halfcheetah", "l1-mb-trpo", "paper").episode_length
     assert f"| halfcheetah, {config.episode_length}-step episodes | l1-mb-trpo |" in (tmp_path / "results" / "table.md").read_text()
