@@ -145,15 +145,22 @@ SAC_LABEL = "brax-sac (halfcheetah)"
 COMPARE_AT = (50_000, 100_000, 200_000)
 
 
-def sac_curve(root: Path) -> dict[str, tuple[np.ndarray, np.ndarray, np.ndarray, int]]:
-    """``{SAC_LABEL: (env_steps [K], mean [K], std [K], seeds)}`` of the ``sac-seed*/sac.jsonl`` under
-    ``root`` (empty without them), over the evaluations every seed has reached; plus, under
-    ``SAC_LABEL + " wall"``, each evaluation's wall seconds (mean over seeds) in the mean's place."""
+def _sac_runs(root: Path) -> list[list[dict]]:
+    """The rows of each ``sac-seed*/sac.jsonl`` under ``root`` that has any, one list per seed."""
     runs = []
     for path in sorted(root.glob(f"{SAC_PREFIX}*/sac.jsonl")):
         rows = [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
         if rows:
             runs.append(rows)
+    return runs
+
+
+def sac_curve(root: Path, runs: list[list[dict]] | None = None) -> dict[str, tuple[np.ndarray, np.ndarray, np.ndarray, int]]:
+    """``{SAC_LABEL: (env_steps [K], mean [K], std [K], seeds)}`` of the ``sac-seed*/sac.jsonl`` under
+    ``root`` (empty without them), over the evaluations every seed has reached; plus, under
+    ``SAC_LABEL + " wall"``, each evaluation's wall seconds (mean over seeds) in the mean's place.
+    ``runs``: :func:`_sac_runs` of ``root``, where the caller has read them already."""
+    runs = _sac_runs(root) if runs is None else runs
     if not runs:
         return {}
     k = min(map(len, runs))
@@ -183,12 +190,12 @@ def horizon_comparison(root: Path) -> list[dict]:
         card = json.loads((run_dir / runlog.CONFIG_FILE).read_text()).get("device_kind", "?")
         for label, (x, mean, std, n) in plot.curves([run_dir]).items():
             out.append(_compare(label, x, mean, std, n, walls[: len(x)], card, (1, 1)))
-    sac = sac_curve(root)
-    if sac:
+    runs = _sac_runs(root)
+    if runs:
+        sac = sac_curve(root, runs)
         x, mean, std, n = sac[SAC_LABEL]
-        rows = [json.loads(line) for p in root.glob(f"{SAC_PREFIX}*/sac.jsonl") for line in p.read_text().splitlines() if line.strip()]
-        shared = [r.get("concurrent", 1) for r in rows]
-        out.append(_compare(SAC_LABEL, x, mean, std, n, sac[SAC_LABEL + " wall"][1], rows[0].get("card", "?"),
+        shared = [r.get("concurrent", 1) for rows in runs for r in rows]
+        out.append(_compare(SAC_LABEL, x, mean, std, n, sac[SAC_LABEL + " wall"][1], runs[0][0].get("card", "?"),
                             (min(shared), max(shared))))
     return out
 
@@ -261,13 +268,11 @@ def report(root: Path, results: Path) -> list[dict]:
         with open(results / f"{figure}.csv", "w", newline="") as f:
             w = csv.writer(f)
             w.writerow(["job", "curve", "env_steps", "mean_eval_return", "std_eval_return", "seeds"])
-            for d in dirs:
-                for label, (x, mean, std, n) in curves[d].items():
+            # each job's curves, then the peer's (its seeds' folders as the job)
+            for job, job_curves in [*((d.name, curves[d]) for d in dirs), (f"{SAC_PREFIX}*", extra)]:
+                for label, (x, mean, std, n) in job_curves.items():
                     for xi, mi, si in zip(x, mean, std):
-                        w.writerow([d.name, label, int(xi), f"{mi:.4f}", f"{si:.4f}", n])
-            for label, (x, mean, std, n) in extra.items():  # the peer's curve, its seeds' folders as job
-                for xi, mi, si in zip(x, mean, std):
-                    w.writerow([f"{SAC_PREFIX}*", label, int(xi), f"{mi:.4f}", f"{si:.4f}", n])
+                        w.writerow([job, label, int(xi), f"{mi:.4f}", f"{si:.4f}", n])
         for d in dirs:
             for summary in job_summaries(d, curves[d]):
                 summaries.append(dict(summary, figure=figure))
