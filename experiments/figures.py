@@ -51,12 +51,23 @@ FIGURES = {
     # control here) and bounded at 10 stds of the data (--imagine-obs-bound); a few imagined trajectories of
     # some seeds reach 2,000 stds (experiments/RESULTS.md). 3 seeds each, 6 stages
     "obs-bound": [("abl-halfcheetah-l1-obs-bound", "halfcheetah", "l1-mb-trpo", 3, 6, {"imagine_obs_bound": (0.0, 10.0)})],
+    # Figure 2 again with imagined states bounded at 10 stds: unbounded, a few critics are frozen fitted on
+    # states 1e6 stds out (TD loss 1e7-1e15), so figure2 does not say whether D^G helps with a sane critic
+    # (experiments/RESULTS.md). The second job keeps D^G's mean term alone (the max term is 98 % of it)
+    "dg-bounded": [
+        ("abl-noisy-l1-dg-bounded", "noisy-halfcheetah", "l1-mb-trpo", 4, 47,
+         {"dg_coef": (0.0, 1e-3), "imagine_obs_bound": (10.0,)}),
+        ("abl-noisy-l1-dg-bounded-mean-term", "noisy-halfcheetah", "l1-mb-trpo", 4, 47,
+         {"dg_coef": (1e-3,), "dg_max_weight": (0.0,), "imagine_obs_bound": (10.0,)}),
+    ],
 }
 # a figure's run folders are those under --root named with its prefix (jobs of earlier layouts too)
 PREFIX = {"figure1": "fig1-", "figure2": "fig2-", "horizon1000": "h1000-",
-          "olbo-block-cg": "abl-halfcheetah-olbo-block-cg", "obs-bound": "abl-halfcheetah-l1-obs-bound"}
-# runs of other figures drawn in a figure's plots as its reference (the ablation against Figure 1's curves)
-REFERENCE = {"olbo-block-cg": ("fig1-halfcheetah-mb-trpo", "fig1-halfcheetah-olbo")}
+          "olbo-block-cg": "abl-halfcheetah-olbo-block-cg", "obs-bound": "abl-halfcheetah-l1-obs-bound",
+          "dg-bounded": "abl-noisy-l1-dg-bounded"}
+# runs of other figures drawn in a figure's plots as its reference (the ablations against the paper's
+# figures; a curve's label names its non-default settings, so the two never merge)
+REFERENCE = {"olbo-block-cg": ("fig1-halfcheetah-mb-trpo", "fig1-halfcheetah-olbo"), "dg-bounded": ("fig2-noisy-l1-dg",)}
 
 
 def run(figure: str, root: Path, budget: float, fraction: float = 1.0, jobs: tuple[str, ...] = ()) -> int:

@@ -44,6 +44,7 @@ SWEEPABLE = (
     "dg_coef",
     "dg_critic_lr",
     "dg_tau",
+    "dg_max_weight",
     "olbo_model_kl_weight",
     "imagine_obs_bound",
 )
@@ -124,6 +125,9 @@ class Config:
     dg_coef: tuple[float, ...] = (0.0,)  # weight of D^G in the model loss (the paper: 1e-3); 0 is off
     dg_critic_lr: tuple[float, ...] = (1e-3,)  # Adam, DDPG's critic rate
     dg_tau: tuple[float, ...] = (1e-5,)  # target soft update: DDPG's 1e-3, 100 times slower (section 5)
+    # w of the model loss's D^G = kappa eps_1 + w kappa^2 delta eps_max: 1 is eq. (4.8); 0 leaves the mean
+    # term alone, an ablation (the max term is 98 % of D^G on noisy-halfcheetah, experiments/RESULTS.md)
+    dg_max_weight: tuple[float, ...] = (1.0,)
     # w of OLBO's joint trust region KL(pi_old || pi) + w KL(M_old || M) <= max_kl (augmented.trpo_objectives):
     # 1 is the KL of pi~ itself (the paper); with olbo_block_cg a larger w moves the model less per step and
     # leaves the policy more of it (experiments/RESULTS.md); with the shared CG it starves the policy further
@@ -224,6 +228,7 @@ class HParams:
     dg_coef: jnp.ndarray
     dg_critic_lr: jnp.ndarray
     dg_tau: jnp.ndarray
+    dg_max_weight: jnp.ndarray
     olbo_model_kl_weight: jnp.ndarray
     imagine_obs_bound: jnp.ndarray
     model_loss: jnp.ndarray  # int32 index into MODEL_LOSSES; read only when Config.traced_model_loss
@@ -394,6 +399,7 @@ def validate(config: Config) -> None:
         "dg_coef": (lambda v: v >= 0, ">= 0"),
         "dg_critic_lr": (lambda v: v > 0, "> 0"),
         "dg_tau": (lambda v: 0 <= v <= 1, "in [0, 1]"),
+        "dg_max_weight": (lambda v: v >= 0, ">= 0"),
         "olbo_model_kl_weight": (lambda v: v > 0, "> 0"),
         "imagine_obs_bound": (lambda v: v >= 0, ">= 0 (0: no bound)"),
     }

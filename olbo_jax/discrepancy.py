@@ -167,10 +167,20 @@ def epsilons(g: jax.Array) -> tuple[jax.Array, jax.Array]:
     return a.mean(-1), a.max(-1)
 
 
-def dg_bound(eps_1: jax.Array, eps_max: jax.Array, discount: jax.Array | float, delta: jax.Array | float) -> jax.Array:
-    """``D^G = kappa eps_1 + kappa^2 delta eps_max``, eq. (4.8)."""
+def dg_bound(
+    eps_1: jax.Array,
+    eps_max: jax.Array,
+    discount: jax.Array | float,
+    delta: jax.Array | float,
+    max_weight: jax.Array | float = 1.0,
+) -> jax.Array:
+    """``D^G = kappa eps_1 + w kappa^2 delta eps_max``, eq. (4.8) at ``max_weight`` w = 1.
+
+    ``w`` = 0 keeps the mean term alone (``Config.dg_max_weight``, an ablation); the bound reported in the
+    metrics is always eq. (4.8)'s.
+    """
     k = kappa(discount)
-    return k * eps_1 + k * k * delta * eps_max
+    return k * eps_1 + max_weight * k * k * delta * eps_max
 
 
 def dg_loss(
@@ -182,8 +192,10 @@ def dg_loss(
     discount: jax.Array | float,
     delta: jax.Array | float,
     coef: jax.Array | float,
+    max_weight: jax.Array | float = 1.0,
 ) -> jax.Array:
-    """``coef * sum_e D^G_e``: the discrepancy term added to the model's L1 objective (section 5).
+    """``coef * sum_e D^G_e``: the discrepancy term added to the model's L1 objective (section 5), with
+    the max term weighted by ``max_weight`` (:func:`dg_bound`; 1 is eq. (4.8)).
 
     Summed over members as :func:`olbo_jax.dynamics.fit` sums their losses, so each member gets the gradient
     of its own bound. The critic is a constant here (only the model is differentiated). Signature fits
@@ -191,7 +203,7 @@ def dg_loss(
     """
     critic = jax.lax.stop_gradient(critic)
     eps_1, eps_max = epsilons(g_values(critic, model, normaliser, batch))
-    return coef * dg_bound(eps_1, eps_max, discount, delta).sum()
+    return coef * dg_bound(eps_1, eps_max, discount, delta, max_weight).sum()
 
 
 def lipschitz_estimate(critic: CriticState, obs: jax.Array) -> jax.Array:

@@ -18,8 +18,8 @@ def curves(
 ) -> dict[str, tuple[np.ndarray, np.ndarray, np.ndarray, int]]:
     """``label -> (env_steps [K], mean [K], std [K], num_seeds)`` of run folders.
 
-    Runs that share algorithm (an ``mb-trpo`` run counts as its loss's baseline), env and every swept
-    hyperparameter (they differ only in the seed) form one curve, across folders too (the ``process-I``
+    Runs that share algorithm (an ``mb-trpo`` run counts as its loss's baseline), env and every swept or
+    non-default hyperparameter (they differ only in the seed) form one curve, across folders too (the ``process-I``
     folders of a multi-host run); a stage enters a curve only when every seed of it has reached that
     stage. Failed (masked) runs are left out.
 
@@ -35,7 +35,7 @@ def curves(
             raise RunDirError(f"{run_dir} holds no run (no {runlog.CONFIG_FILE})")
         meta = json.loads(config_path.read_text())
         config, sweepable = meta["config"], meta.get("sweepable", [])
-        swept = [n for n in sweepable if len(config.get(n, [])) > 1]
+        swept = _shown_hparams(config, sweepable)
         last: dict[tuple[str, int], int] = {}  # (label, seed) -> its last stage in this folder
         for row in runlog.read_metrics(run_dir / runlog.METRICS_FILE):
             if row.get(metric) is None or row.get("failed"):
@@ -60,9 +60,20 @@ def curves(
     return out
 
 
+def _shown_hparams(config: dict, sweepable: Sequence[str]) -> list[str]:
+    """The hyperparameters a curve's label names: those swept in its run (several values), and those set
+    to one value other than :class:`olbo_jax.config.Config`'s default, so that runs of two folders that
+    differ in a fixed setting (``--imagine-obs-bound 10`` in one) are two curves, not one."""
+    from olbo_jax.config import Config
+
+    default = Config()
+    return [n for n in sweepable if n in config and (
+        len(config[n]) > 1 or (hasattr(default, n) and tuple(config[n]) != tuple(getattr(default, n))))]
+
+
 def _label(row: dict, config: dict, swept: list[str]) -> str:
     """The curve of a run: its algorithm (an mb-trpo run with model loss "l2" is the l2-mb-trpo baseline's),
-    env and swept hyperparameters."""
+    env and the hyperparameters :func:`_shown_hparams` names."""
     hp = ", ".join(f"{n}={row[n]:g}" for n in swept)
     algo = f"{row['model_loss']}-mb-trpo" if "model_loss" in row else config["algo"]
     return f"{algo} ({config['env']})" + (f" {hp}" if hp else "")

@@ -278,7 +278,8 @@ def _dg_extra_loss(s: _Setup, state: TrainState, hp: HParams):
         return None
     coef = hp.dg_coef * (state.stage >= s.config.dg_critic_stages).astype(jnp.float32)
     return functools.partial(
-        discrepancy.dg_loss, state.critic, discount=hp.discount, delta=hp.kl_radius, coef=coef
+        discrepancy.dg_loss, state.critic, discount=hp.discount, delta=hp.kl_radius, coef=coef,
+        max_weight=hp.dg_max_weight,
     )
 
 

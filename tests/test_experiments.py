@@ -82,27 +82,52 @@ def test_every_job_of_every_figure_is_a_valid_paper_config(tmp_path, monkeypatch
     assert ablation.olbo_block_cg and ablation.olbo_model_kl_weight == (1.0, 100.0) and ablation.sweep_size == 4
     bound = configs["abl-halfcheetah-l1-obs-bound"]
     assert bound.imagine_obs_bound == (0.0, 10.0) and bound.algo == "l1-mb-trpo" and bound.sweep_size == 6
+    dg, mean_term = configs["abl-noisy-l1-dg-bounded"], configs["abl-noisy-l1-dg-bounded-mean-term"]
+    assert dg.dg_coef == (0.0, 1e-3) and dg.imagine_obs_bound == (10.0,) and dg.sweep_size == 8
+    assert mean_term.dg_max_weight == (0.0,) and mean_term.dg_coef == (1e-3,) and mean_term.sweep_size == 4
+    assert {c.stages for c in (dg, mean_term)} == {1} and configs["fig2-noisy-l1-dg"].dg_max_weight == (1.0,)
     # no figure's runs are globbed into another's by its prefix
     names = [name for jobs in figures.FIGURES.values() for name, *_ in jobs]
     for figure, prefix in figures.PREFIX.items():
         assert {n for n in names if n.startswith(prefix)} == {name for name, *_ in figures.FIGURES[figure]}
 
 
-def test_report_draws_a_figures_reference_runs_in_its_plot_only(tmp_path, monkeypatch):
-    """The ablation's plot carries Figure 1's HalfCheetah curves; its table and CSV hold its own runs."""
+def _fake_run(root, name, env, algo, returns=(0.0, 1.0), **overrides):
+    """A run folder of 2 smoke stages, 2 seeds, every run scoring ``returns[k]`` at stage k."""
     import json
 
     from olbo_jax import config as cfg
+
+    config = cfg.make_config(env, algo, "smoke", seeds=(0, 1), **overrides)
+    d = root / name
+    d.mkdir(parents=True)
+    (d / "config.json").write_text(json.dumps({"config": config.to_json(), "sweepable": list(cfg.SWEEPABLE)}))
+    rows = [{**r, "stage": k, "env_steps": 80 * (k + 1), "eval_return": returns[k], "time_stage": 1.0}
+            for k in range(2) for r in cfg.sweep_runs(config)]
+    (d / "metrics.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))
+
+
+def test_runs_that_differ_in_a_fixed_setting_are_two_curves(tmp_path):
+    """Figure 2's unbounded runs and the bounded ablation's share algo, env and dg_coef; the bound, set to
+    one value in one folder, keeps them apart (merged, each curve would average the two)."""
+    from olbo_jax import plot
+
+    _fake_run(tmp_path, "fig2", "noisy-halfcheetah", "l1-mb-trpo", (0.0, 1.0), dg_coef=(1e-3,))
+    _fake_run(tmp_path, "bounded", "noisy-halfcheetah", "l1-mb-trpo", (5.0, 7.0), dg_coef=(1e-3,), imagine_obs_bound=(10.0,))
+    _fake_run(tmp_path, "mean", "noisy-halfcheetah", "l1-mb-trpo", (2.0, 3.0), dg_coef=(1e-3,), dg_max_weight=(0.0,))
+    curves = plot.curves([tmp_path / "fig2", tmp_path / "bounded", tmp_path / "mean"])
+    finals = {label: (float(mean[-1]), n) for label, (_, mean, _, n) in curves.items()}
+    assert finals == {"l1-mb-trpo (noisy-halfcheetah) dg_coef=0.001": (1.0, 2),
+                      "l1-mb-trpo (noisy-halfcheetah) dg_coef=0.001, imagine_obs_bound=10": (7.0, 2),
+                      "l1-mb-trpo (noisy-halfcheetah) dg_coef=0.001, dg_max_weight=0": (3.0, 2)}
+
+
+def test_report_draws_a_figures_reference_runs_in_its_plot_only(tmp_path, monkeypatch):
+    """The ablation's plot carries Figure 1's HalfCheetah curves; its table and CSV hold its own runs."""
     from olbo_jax import plot
 
     def fake_run(name, env, algo, **overrides):
-        config = cfg.make_config(env, algo, "smoke", seeds=(0, 1), **overrides)
-        d = tmp_path / "runs" / name
-        d.mkdir(parents=True)
-        (d / "config.json").write_text(json.dumps({"config": config.to_json(), "sweepable": list(cfg.SWEEPABLE)}))
-        rows = [{**r, "stage": k, "env_steps": 80 * (k + 1), "eval_return": float(k), "time_stage": 1.0}
-                for k in range(2) for r in cfg.sweep_runs(config)]
-        (d / "metrics.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))
+        _fake_run(tmp_path / "runs", name, env, algo, **overrides)
 
     fake_run("abl-halfcheetah-olbo-block-cg", "halfcheetah", "olbo", olbo_block_cg=True, olbo_model_kl_weight=(1.0, 100.0))
     fake_run("fig1-halfcheetah-olbo", "halfcheetah", "olbo")

@@ -136,6 +136,7 @@ def test_a_state_bound_clips_the_state_m_tilde_reads_off_the_action_not_the_acti
         (dict(kl_radius=0.0), "kl-radius: must be > 0"),
         (dict(olbo_model_kl_weight=0.0), "olbo-model-kl-weight: must be > 0"),
         (dict(imagine_obs_bound=-1.0), "imagine-obs-bound: must be >= 0"),
+        (dict(dg_max_weight=-0.5), "dg-max-weight: must be >= 0"),
     ],
 )
 def test_bad_olbo_settings_name_the_field(overrides, message):
@@ -327,6 +328,30 @@ def test_dg_formula_by_hand():
     # gamma 0.5: kappa 1, D = 2 + 1 * 0.1 * 3 = 2.3 and 0.5 + 0.05; gamma 0.9: kappa 9, D = 18 + 81 * 0.3 = 42.3
     np.testing.assert_allclose(np.asarray(dg.dg_bound(eps_1, eps_max, 0.5, 0.1)), [2.3, 0.55], rtol=1e-6)
     np.testing.assert_allclose(float(dg.dg_bound(eps_1, eps_max, 0.9, 0.1)[0]), 42.3, rtol=1e-5)
+    # the max term weighted: 0 leaves kappa eps_1 (18 at gamma 0.9), 0.5 half the max term (18 + 12.15)
+    np.testing.assert_allclose(np.asarray(dg.dg_bound(eps_1, eps_max, 0.9, 0.1, 0.0)), [18.0, 4.5], rtol=1e-5)
+    np.testing.assert_allclose(float(dg.dg_bound(eps_1, eps_max, 0.9, 0.1, 0.5)[0]), 30.15, rtol=1e-5)
+
+
+def test_dg_loss_without_its_max_term_is_the_mean_term_s_gradient():
+    """``max_weight`` 0: the loss and its gradient are ``coef kappa sum_e mean_B |G|``, computed here from the
+    critic and the model's predictions directly; at 1 the loss is larger by the max term."""
+    model, norm, real, critic = _exact_model_case()
+    wrong = jax.tree_util.tree_map(lambda x: x + 0.05, model)
+    per_member = jax.tree_util.tree_map(lambda x: jnp.stack([x, x]), real)
+
+    def mean_term(p):
+        pred = dynamics.predict(p, norm, real.obs, real.action)  # [E, B, obs]
+        g = dg.critic_value(critic, pred) - dg.critic_value(critic, real.next_obs)
+        return 2.0 * 99.0 * jnp.abs(g).mean(-1).sum()  # coef 2, kappa 99
+
+    def loss(p, w):
+        return dg.dg_loss(critic, p, norm, per_member, discount=0.99, delta=0.1, coef=2.0, max_weight=w)
+
+    np.testing.assert_allclose(float(loss(wrong, 0.0)), float(mean_term(wrong)), rtol=1e-5)
+    for a, b in zip(jax.tree_util.tree_leaves(jax.grad(loss)(wrong, 0.0)), jax.tree_util.tree_leaves(jax.grad(mean_term)(wrong))):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-4, atol=1e-7)
+    assert float(loss(wrong, 1.0)) > float(loss(wrong, 0.0)) * 1.5
 
 
 def _td_batch(key, n=64):
@@ -425,12 +450,16 @@ def test_olbo_warm_starts_as_l1_mb_trpo_then_trains_policy_and_model_jointly(tmp
 
 def test_l1_mb_trpo_with_the_discrepancy_loss_on_noisy_halfcheetah(tmp_path):
     out = tmp_path / "dg"
+    # the max term at its weight of eq. (4.8) and without it (run 1), one program
     proc = olbo("train", "--env", "noisy-halfcheetah", "--algo", "l1-mb-trpo", *_FAST, "--dg-coef", "1e-3",
-                "--out", str(out))
+                "--dg-max-weight", "1", "0", "--out", str(out))
     assert proc.returncode == 0, proc.stderr
-    rows = metrics(out)
-    assert [r["stage"] for r in rows] == [0, 1]
+    rows = sorted(metrics(out), key=lambda r: (r["run"], r["stage"]))
+    assert [(r["run"], r["stage"], r["dg_max_weight"]) for r in rows] == [(0, 0, 1.0), (0, 1, 1.0), (1, 0, 0.0), (1, 1, 0.0)]
     _finite_rows(rows)
+    # before D^G joins the loss the two runs are one; after, the weight changes the model's fit
+    assert rows[0]["model_train_loss"] == pytest.approx(rows[2]["model_train_loss"], rel=1e-6)
+    assert rows[1]["model_train_loss"] != pytest.approx(rows[3]["model_train_loss"], rel=1e-6)
     for r in rows:
         assert r["dg_coef"] == 1e-3
         for key in ("dg_eps1", "dg_eps_max", "dg_bound", "norm_bound", "dg_critic_loss"):
@@ -439,7 +468,7 @@ def test_l1_mb_trpo_with_the_discrepancy_loss_on_noisy_halfcheetah(tmp_path):
         assert r["dg_bound"] == pytest.approx(kappa * r["dg_eps1"] + kappa**2 * r["kl_radius"] * r["dg_eps_max"], rel=1e-4)
         assert r["dg_eps_max"] >= r["dg_eps1"]
     # smoke: the critic trains in stage 0 and is frozen after it; the loss term weighs in from stage 1
-    assert [r["dg_active"] for r in rows] == [0.0, 1.0]
+    assert [r["dg_active"] for r in rows] == [0.0, 1.0, 0.0, 1.0]
 
 
 def test_a_sweep_s_shared_stage_counter_keeps_olbo_s_phase_choice_a_branch():
