@@ -45,8 +45,11 @@ FIGURES = {
     # a session's failed starts). With the shared CG the policy gets 0.03 % of each joint step on
     # HalfCheetah; with block CG, 13 % at 1 and 91 % at 100 (experiments/RESULTS.md, measured on the CPU).
     # 3 joint stages after the 3 warm-up ones, against figure1's l1-mb-trpo and olbo
+    # With it OLBO beat L1 to 180k (2 seeds a weight, experiments/RESULTS.md); the second job is the claim's
+    # test at Figure 1's size: 5 seeds at W = 1 over the paper's 24 stages (run it with --jobs, over calls)
     "olbo-block-cg": [("abl-halfcheetah-olbo-block-cg", "halfcheetah", "olbo", 2, 6,
-                       {"olbo_block_cg": True, "olbo_model_kl_weight": (1.0, 100.0)})],
+                       {"olbo_block_cg": True, "olbo_model_kl_weight": (1.0, 100.0)}),
+                      ("abl-halfcheetah-olbo-block-cg-5-seeds", "halfcheetah", "olbo", 5, 24, {"olbo_block_cg": True})],
     # not a figure of the paper either: L1-MB-TRPO with imagined states unbounded (the paper's, its own
     # control here) and bounded at 10 stds of the data (--imagine-obs-bound); a few imagined trajectories of
     # some seeds reach 2,000 stds (experiments/RESULTS.md). 3 seeds each, 6 stages

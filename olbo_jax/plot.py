@@ -71,10 +71,15 @@ def _shown_hparams(config: dict, sweepable: Sequence[str]) -> list[str]:
         len(config[n]) > 1 or (hasattr(default, n) and tuple(config[n]) != tuple(getattr(default, n))))]
 
 
+# static switches that change what an algorithm computes; a run with one on is a variant, named in its label
+VARIANT_SWITCHES = ("olbo_block_cg", "olbo_policy_kl", "update_normaliser_every_stage")
+
+
 def _label(row: dict, config: dict, swept: list[str]) -> str:
     """The curve of a run: its algorithm (an mb-trpo run with model loss "l2" is the l2-mb-trpo baseline's),
-    env and the hyperparameters :func:`_shown_hparams` names."""
-    hp = ", ".join(f"{n}={row[n]:g}" for n in swept)
+    env, the switches of :data:`VARIANT_SWITCHES` it turns on and the hyperparameters
+    :func:`_shown_hparams` names."""
+    hp = ", ".join([n.replace("_", "-") for n in VARIANT_SWITCHES if config.get(n)] + [f"{n}={row[n]:g}" for n in swept])
     algo = f"{row['model_loss']}-mb-trpo" if "model_loss" in row else config["algo"]
     return f"{algo} ({config['env']})" + (f" {hp}" if hp else "")
 

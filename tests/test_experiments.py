@@ -80,6 +80,8 @@ def test_every_job_of_every_figure_is_a_valid_paper_config(tmp_path, monkeypatch
     assert len(configs) == sum(map(len, figures.FIGURES.values()))
     ablation = configs["abl-halfcheetah-olbo-block-cg"]
     assert ablation.olbo_block_cg and ablation.olbo_model_kl_weight == (1.0, 100.0) and ablation.sweep_size == 4
+    five = configs["abl-halfcheetah-olbo-block-cg-5-seeds"]
+    assert five.olbo_block_cg and five.olbo_model_kl_weight == (1.0,) and five.sweep_size == 5
     bound = configs["abl-halfcheetah-l1-obs-bound"]
     assert bound.imagine_obs_bound == (0.0, 10.0) and bound.algo == "l1-mb-trpo" and bound.sweep_size == 6
     dg, mean_term = configs["abl-noisy-l1-dg-bounded"], configs["abl-noisy-l1-dg-bounded-mean-term"]
@@ -109,7 +111,8 @@ def _fake_run(root, name, env, algo, returns=(0.0, 1.0), **overrides):
 
 def test_runs_that_differ_in_a_fixed_setting_are_two_curves(tmp_path):
     """Figure 2's unbounded runs and the bounded ablation's share algo, env and dg_coef; the bound, set to
-    one value in one folder, keeps them apart (merged, each curve would average the two)."""
+    one value in one folder, keeps them apart (merged, each curve would average the two). So does a
+    variant's switch (OLBO with one CG per block against the paper's OLBO)."""
     from olbo_jax import plot
 
     _fake_run(tmp_path, "fig2", "noisy-halfcheetah", "l1-mb-trpo", (0.0, 1.0), dg_coef=(1e-3,))
@@ -117,6 +120,11 @@ def test_runs_that_differ_in_a_fixed_setting_are_two_curves(tmp_path):
     _fake_run(tmp_path, "mean", "noisy-halfcheetah", "l1-mb-trpo", (2.0, 3.0), dg_coef=(1e-3,), dg_max_weight=(0.0,))
     curves = plot.curves([tmp_path / "fig2", tmp_path / "bounded", tmp_path / "mean"])
     finals = {label: (float(mean[-1]), n) for label, (_, mean, _, n) in curves.items()}
+    _fake_run(tmp_path, "olbo", "halfcheetah", "olbo", (4.0, 6.0))
+    _fake_run(tmp_path, "block", "halfcheetah", "olbo", (4.0, 9.0), olbo_block_cg=True)
+    both = plot.curves([tmp_path / "olbo", tmp_path / "block"])
+    assert {label: float(mean[-1]) for label, (_, mean, _, _) in both.items()} == {
+        "olbo (halfcheetah)": 6.0, "olbo (halfcheetah) olbo-block-cg": 9.0}
     assert finals == {"l1-mb-trpo (noisy-halfcheetah) dg_coef=0.001": (1.0, 2),
                       "l1-mb-trpo (noisy-halfcheetah) dg_coef=0.001, imagine_obs_bound=10": (7.0, 2),
                       "l1-mb-trpo (noisy-halfcheetah) dg_coef=0.001, dg_max_weight=0": (3.0, 2)}
