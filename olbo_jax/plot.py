@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 from collections import defaultdict
 from pathlib import Path
@@ -35,18 +36,18 @@ def curves(
             raise RunDirError(f"{run_dir} holds no run (no {runlog.CONFIG_FILE})")
         meta = json.loads(config_path.read_text())
         config, sweepable = meta["config"], meta.get("sweepable", [])
-        swept = _shown_hparams(config, sweepable)
+        shown = _shown_settings(config, sweepable)
         last: dict[tuple[str, int], int] = {}  # (label, seed) -> its last stage in this folder
         for row in runlog.read_metrics(run_dir / runlog.METRICS_FILE):
             if row.get(metric) is None or row.get("failed"):
                 continue
-            label = _label(row, config, swept)
+            label = _label(row, config, shown)
             groups[label][row["stage"]][row["seed"]] = (row.get("eval_env_steps", row["env_steps"]), row[metric])
             last[label, row["seed"]] = max(row["stage"], last.get((label, row["seed"]), row["stage"]))
         for row in runlog.read_metrics(run_dir / runlog.FINAL_EVAL_FILE):
             if row.get(metric) is None or row.get("failed"):
                 continue
-            label = _label(row, config, swept)
+            label = _label(row, config, shown)
             k = last.get((label, row["seed"]))
             if k is not None and row["env_steps"] > groups[label][k][row["seed"]][0]:
                 groups[label][k + 1][row["seed"]] = (row["env_steps"], row[metric])
@@ -60,26 +61,29 @@ def curves(
     return out
 
 
-def _shown_hparams(config: dict, sweepable: Sequence[str]) -> list[str]:
-    """The hyperparameters a curve's label names: those swept in its run (several values), and those set
-    to one value other than :class:`olbo_jax.config.Config`'s default, so that runs of two folders that
-    differ in a fixed setting (``--imagine-obs-bound 10`` in one) are two curves, not one."""
+def _shown_settings(config: dict, sweepable: Sequence[str]) -> tuple[list[str], list[str]]:
+    """What a curve's label names besides algorithm and env: ``(switches, hyperparameters)``.
+
+    The switches are the boolean fields of :class:`olbo_jax.config.Config` turned away from their default
+    (``olbo_block_cg``); the hyperparameters are those swept in the run (several values) or set to one value
+    other than the default. So runs of two folders that differ in a fixed setting (``--imagine-obs-bound 10``
+    or ``--olbo-block-cg`` in one) are two curves, not one averaged over both.
+    """
     from olbo_jax.config import Config
 
     default = Config()
-    return [n for n in sweepable if n in config and (
-        len(config[n]) > 1 or (hasattr(default, n) and tuple(config[n]) != tuple(getattr(default, n))))]
+    switches = [f.name for f in dataclasses.fields(Config)
+                if isinstance(f.default, bool) and config.get(f.name, f.default) != f.default]
+    hparams = [n for n in sweepable if n in config and (
+        len(config[n]) > 1 or tuple(config[n]) != tuple(getattr(default, n, config[n])))]
+    return switches, hparams
 
 
-# static switches that change what an algorithm computes; a run with one on is a variant, named in its label
-VARIANT_SWITCHES = ("olbo_block_cg", "olbo_policy_kl", "update_normaliser_every_stage")
-
-
-def _label(row: dict, config: dict, swept: list[str]) -> str:
+def _label(row: dict, config: dict, shown: tuple[list[str], list[str]]) -> str:
     """The curve of a run: its algorithm (an mb-trpo run with model loss "l2" is the l2-mb-trpo baseline's),
-    env, the switches of :data:`VARIANT_SWITCHES` it turns on and the hyperparameters
-    :func:`_shown_hparams` names."""
-    hp = ", ".join([n.replace("_", "-") for n in VARIANT_SWITCHES if config.get(n)] + [f"{n}={row[n]:g}" for n in swept])
+    env, and the settings :func:`_shown_settings` names (``shown``)."""
+    switches, hparams = shown
+    hp = ", ".join([n.replace("_", "-") for n in switches] + [f"{n}={row[n]:g}" for n in hparams])
     algo = f"{row['model_loss']}-mb-trpo" if "model_loss" in row else config["algo"]
     return f"{algo} ({config['env']})" + (f" {hp}" if hp else "")
 
