@@ -8,7 +8,8 @@ Writes ``OUT/sac.jsonl``, one JSON line per evaluation (``env_steps``; ``eval_re
 undiscounted return of one episode on each of 128 eval envs, stochastic policy as brax's default;
 ``wall_s`` since the run began, before the env is built, so compilation is included; ``card``, the JAX
 device kind; ``seed``; ``concurrent``, how many processes shared the device, ``--concurrent``, so that
-a wall time measured beside others is not read as one run's alone), and prints a table at the end.
+a wall time measured beside others is not read as one run's alone; ``episode_length``), and prints a
+table at the end.
 
 Hyperparameters. Brax's training colab publishes SAC configs for Hopper and Walker2d only (its
 HalfCheetah entry is PPO). We take the SAC Hopper shape (learning rate 6e-4, 128 envs, batch 512, 64
@@ -174,6 +175,7 @@ def run(out: Path, cfg: dict, seed: int, concurrent: int = 1) -> list[dict]:
             card=card,
             seed=seed,
             concurrent=concurrent,
+            episode_length=cfg["episode_length"],
         )
         rows.append(row)
         with path.open("a") as f:

@@ -130,31 +130,43 @@ def job_summaries(run_dir: Path, curves: dict | None = None) -> list[dict]:
     meta = json.loads((run_dir / runlog.CONFIG_FILE).read_text())
     env = meta["config"]["env"]
     walls = _job_walls(run_dir)
-    reach = REACH.get(env, float("inf"))
     out = []
     for label, (x, mean, std, n) in (plot.curves([run_dir]) if curves is None else curves).items():
         if not len(x):
             continue
-        hit = np.flatnonzero(mean >= reach)
-        best = int(np.argmax(mean))
         out.append({
             "job": run_dir.name, "env": env, "algo": label.split(" (")[0], "label": label, "seeds": n,
             "episode_length": meta["config"]["episode_length"],
             "curve": label.replace(f" ({env})", "", 1),  # the algorithm and its swept hyperparameters
             "card": meta.get("device_kind", meta.get("devices", ["?"])[0]),
-            "env_steps": int(x[-1]), "stages": min(len(x), len(walls)),
-            "final": (float(mean[-1]), float(std[-1])),
-            "best": (float(mean[best]), float(std[best]), int(x[best])),
-            "reach": reach, "steps_to_reach": int(x[hit[0]]) if len(hit) else None,
-            "wall_to_reach_s": float(walls[min(hit[0], len(walls) - 1)]) if len(hit) else None,
-            "wall_s": float(walls[min(len(x), len(walls)) - 1]),
+            **_curve_summary(x, mean, std, walls, REACH.get(env, float("inf"))),
         })
     return out
+
+
+def _curve_summary(x, mean, std, walls, reach: float) -> dict:
+    """One curve's last point, final and best mean return (+- std), and the steps and wall seconds to reach
+    ``reach``. ``x, mean, std``: ``[K]``; ``walls``: the wall seconds at each point ``[<= K]`` (a final
+    evaluation after the last stage gets the last stage's)."""
+    hit = np.flatnonzero(mean >= reach)
+    best = int(np.argmax(mean))
+    return {
+        "env_steps": int(x[-1]), "stages": min(len(x), len(walls)),
+        "final": (float(mean[-1]), float(std[-1])),
+        "best": (float(mean[best]), float(std[best]), int(x[best])),
+        "reach": reach, "steps_to_reach": int(x[hit[0]]) if len(hit) else None,
+        "wall_to_reach_s": float(walls[min(hit[0], len(walls) - 1)]) if len(hit) else None,
+        "wall_s": float(walls[min(len(x), len(walls)) - 1]),
+    }
 
 
 # the peer of the horizon1000 figure: benchmarks/brax_sac.py's runs, one folder per seed under --root
 SAC_PREFIX = "sac-seed"
 SAC_LABEL = "brax-sac (halfcheetah)"
+SAC_ENV = "halfcheetah"
+# the episodes of SAC's rows that do not record theirs (those before 2026-12-15 evening): the horizon1000
+# jobs', which benchmarks/brax_sac.py's FULL config matches
+SAC_EPISODE_LENGTH = FIGURES["horizon1000"][0][5]["episode_length"]
 # where the horizon1000 comparison is read: return and wall time at these real env steps
 COMPARE_AT = (50_000, 100_000, 200_000)
 
@@ -208,10 +220,41 @@ def horizon_comparison(root: Path) -> list[dict]:
     if runs:
         sac = sac_curve(root, runs)
         x, mean, std, n = sac[SAC_LABEL]
-        shared = [r.get("concurrent", 1) for rows in runs for r in rows]
         out.append(_compare(SAC_LABEL, x, mean, std, n, sac[SAC_LABEL + " wall"][1], runs[0][0].get("card", "?"),
-                            (min(shared), max(shared))))
+                            _sac_concurrent(runs)))
     return out
+
+
+def _sac_concurrent(runs: list[list[dict]]) -> tuple[int, int]:
+    """The fewest and most processes that shared the device, over SAC's rows."""
+    shared = [r.get("concurrent", 1) for rows in runs for r in rows]
+    return min(shared), max(shared)
+
+
+def sac_summary(root: Path) -> list[dict]:
+    """Brax SAC's table row under ``root`` (none without ``sac-seed*`` runs), as :func:`job_summaries`'
+    rows: over the evaluations every seed has reached, the wall seconds each evaluation's mean over seeds;
+    its card says how many processes shared it."""
+    runs = _sac_runs(root)
+    if not runs:
+        return []
+    sac = sac_curve(root, runs)
+    x, mean, std, n = sac[SAC_LABEL]
+    return [{
+        "job": f"{SAC_PREFIX}*", "env": SAC_ENV, "algo": SAC_LABEL.split(" (")[0], "label": SAC_LABEL, "seeds": n,
+        "episode_length": runs[0][0].get("episode_length", SAC_EPISODE_LENGTH),
+        "curve": SAC_LABEL.split(" (")[0] + " (brax's evaluation)",
+        "card": _card(runs[0][0].get("card", "?"), _sac_concurrent(runs)),
+        **_curve_summary(x, mean, std, sac[SAC_LABEL + " wall"][1], REACH[SAC_ENV]),
+    }]
+
+
+def _card(card: str, concurrent: tuple[int, int]) -> str:
+    """``card``, and how many processes shared it where more than one did."""
+    few, most = concurrent
+    if most > 1:
+        card += f", {most} processes sharing it" if few == most else f", {few}-{most} processes sharing it (by seed)"
+    return card
 
 
 def _compare(label, x, mean, std, n, walls, card, concurrent) -> dict:
@@ -235,11 +278,7 @@ def _compare_table(rows: list[dict]) -> str:
                 continue
             steps = "" if a["env_steps"] == a["target"] else f" at {a['env_steps']:,}"
             cells.append(f"{a['return'][0]:.1f} +- {a['return'][1]:.1f}{steps} ({a['wall_s']:.0f})")
-        few, most = r["concurrent"]
-        card = r["card"]
-        if most > 1:
-            card += f", {most} processes sharing it" if few == most else f", {few}-{most} processes sharing it (by seed)"
-        lines.append(f"| {r['curve']} | {r['seeds']} | " + " | ".join(cells) + f" | {card} |")
+        lines.append(f"| {r['curve']} | {r['seeds']} | " + " | ".join(cells) + f" | {_card(r['card'], r['concurrent'])} |")
     return "\n".join(lines) + "\n"
 
 
@@ -252,7 +291,7 @@ def _row(j: dict) -> str:
     reach = f"{j['steps_to_reach']:,} ({j['wall_to_reach_s']:.0f} s)" if j["steps_to_reach"] is not None else "not reached"
     best = f"{pm(j['best'])} at {j['best'][2]:,}" if j["best"] else "-"
     # a row whose episodes are not the paper preset's (200 steps) says so: horizon1000's are 1000
-    paper = config.make_config(j["env"], j["algo"], "paper").episode_length
+    paper = config.preset_values("paper", j["env"]).get("episode_length", config.Config.episode_length)
     env = j["env"] if j["episode_length"] == paper else f"{j['env']}, {j['episode_length']}-step episodes"
     return (f"| {env} | {j['curve']} | {j['seeds']} | {j['env_steps']:,} | {pm(j['final'])} | {best} | "
             f"{j['reach']:g}: {reach} | {j['wall_s']:.0f} | {j['card']} |")
@@ -287,10 +326,10 @@ def report(root: Path, results: Path) -> list[dict]:
                 for label, (x, mean, std, n) in job_curves.items():
                     for xi, mi, si in zip(x, mean, std):
                         w.writerow([job, label, int(xi), f"{mi:.4f}", f"{si:.4f}", n])
-        for d in dirs:
-            for summary in job_summaries(d, curves[d]):
-                summaries.append(dict(summary, figure=figure))
-                table.append(_row(summaries[-1]))
+        peer = sac_summary(root) if figure == "horizon1000" else []
+        for summary in [s for d in dirs for s in job_summaries(d, curves[d])] + peer:
+            summaries.append(dict(summary, figure=figure))
+            table.append(_row(summaries[-1]))
     compare = horizon_comparison(root)
     if compare:
         (results / "horizon1000.md").write_text(_compare_table(compare))

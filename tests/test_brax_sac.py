@@ -23,8 +23,9 @@ def test_small_run_logs_evaluations(tmp_path):
     assert steps == brax_sac.eval_points(brax_sac.SMALL)
     assert steps == sorted(set(steps)) and steps[-1] >= brax_sac.SMALL["num_timesteps"]
     for r in rows:
-        assert set(r) == {"env_steps", "eval_return", "wall_s", "card", "seed", "concurrent"}
+        assert set(r) == {"env_steps", "eval_return", "wall_s", "card", "seed", "concurrent", "episode_length"}
         assert math.isfinite(r["eval_return"]) and r["seed"] == 3 and r["card"] and r["concurrent"] == 2
+        assert r["episode_length"] == brax_sac.SMALL["episode_length"]
     walls = [r["wall_s"] for r in rows]
     assert walls == sorted(walls) and walls[0] > 0
 

@@ -191,8 +191,16 @@ def test_horizon_comparison_reads_mb_and_sac_at_50k_100k_200k(tmp_path):
     assert "| cardX |" in table  # the model-based job ran alone
     assert "| cardX, 2 processes sharing it |" in figures._compare_table([dict(sac, concurrent=(2, 2))])
     # the report draws SAC in the horizon1000 plot and writes the comparison
-    figures.report(root, tmp_path / "results")
+    summaries = figures.report(root, tmp_path / "results")
     assert "brax-sac" in (tmp_path / "results" / "horizon1000.md").read_text()
+    # and SAC's row of the table: means 0, 100.5, 201.5, 300 over its 2 seeds, 300 (halfcheetah's stated
+    # return) first at 150k, where the wall is (15 + 16) / 2; its rows record no episode length: 1000
+    (peer,) = [s for s in summaries if s["job"] == "sac-seed*"]
+    assert (peer["seeds"], peer["env_steps"], peer["final"], peer["best"]) == (2, 150_000, (300.0, 0.0), (300.0, 0.0, 150_000))
+    assert (peer["steps_to_reach"], peer["wall_to_reach_s"], peer["wall_s"], peer["figure"]) == (150_000, 15.5, 15.5, "horizon1000")
+    sac_row = next(r for r in (tmp_path / "results" / "table.md").read_text().splitlines() if "brax-sac" in r)
+    assert sac_row.startswith("| halfcheetah, 1000-step episodes | brax-sac (brax's evaluation) | 2 | 150,000 | 300.0 +- 0.0 |")
+    assert sac_row.endswith("| cardX, 1-2 processes sharing it (by seed) |")
     assert (tmp_path / "results" / "horizon1000-halfcheetah.png").stat().st_size > 0
     # and SAC's curve into the figure's CSV beside the model-based one: mean and std over its seeds
     csv_rows = (tmp_path / "results" / "horizon1000.csv").read_text().splitlines()
