@@ -7,8 +7,9 @@
 Each job is one ``olbo train`` sweep (the seeds of one method, or of the three MB-TRPO baselines, or of
 Figure 2's two curves, vmapped in one program) in its own folder under ``--root``. A call works through the jobs in order, resuming each from its checkpoint, and stops at
 a stage boundary once ``--budget`` seconds have passed, so a figure is built over runs of at most 10
-minutes on the GPU machine. ``report`` writes ``experiments/results/*.png``, the curves as CSV and
-``experiments/RESULTS.md``'s table rows.
+minutes on the GPU machine. ``report`` writes ``experiments/results/*.png``, the curves as CSV,
+``experiments/RESULTS.md``'s table rows and ``claims.md``: each of the paper's claims (:data:`CLAIMS`) as a
+Welch test of its two curves at the last step both reached.
 """
 
 from __future__ import annotations
@@ -137,11 +138,17 @@ def job_summaries(run_dir: Path, curves: dict | None = None) -> list[dict]:
         out.append({
             "job": run_dir.name, "env": env, "algo": label.split(" (")[0], "label": label, "seeds": n,
             "episode_length": meta["config"]["episode_length"],
-            "curve": label.replace(f" ({env})", "", 1),  # the algorithm and its swept hyperparameters
+            "curve": _curve_name(label, env),
             "card": meta.get("device_kind", meta.get("devices", ["?"])[0]),
             **_curve_summary(x, mean, std, walls, REACH.get(env, float("inf"))),
         })
     return out
+
+
+def _curve_name(label: str, env: str) -> str:
+    """A curve's name in the tables: its label without the env, i.e. the algorithm and its swept or
+    non-default settings (``"l1-mb-trpo dg_coef=0.001"``)."""
+    return label.replace(f" ({env})", "", 1)
 
 
 def _curve_summary(x, mean, std, walls, reach: float) -> dict:
@@ -163,6 +170,7 @@ def _curve_summary(x, mean, std, walls, reach: float) -> dict:
 # the peer of the horizon1000 figure: benchmarks/brax_sac.py's runs, one folder per seed under --root
 SAC_PREFIX = "sac-seed"
 SAC_LABEL = "brax-sac (halfcheetah)"
+SAC_CURVE = "brax-sac (brax's evaluation)"  # its name in the tables: its returns are not ours (its own evaluation)
 SAC_ENV = "halfcheetah"
 # the episodes of SAC's rows that do not record theirs (those before 2026-12-15 evening): the horizon1000
 # jobs', which benchmarks/brax_sac.py's FULL config matches
@@ -243,7 +251,7 @@ def sac_summary(root: Path) -> list[dict]:
     return [{
         "job": f"{SAC_PREFIX}*", "env": SAC_ENV, "algo": SAC_LABEL.split(" (")[0], "label": SAC_LABEL, "seeds": n,
         "episode_length": runs[0][0].get("episode_length", SAC_EPISODE_LENGTH),
-        "curve": SAC_LABEL.split(" (")[0] + " (brax's evaluation)",
+        "curve": SAC_CURVE,
         "card": _card(runs[0][0].get("card", "?"), _sac_concurrent(runs)),
         **_curve_summary(x, mean, std, sac[SAC_LABEL + " wall"][1], REACH[SAC_ENV]),
     }]
@@ -282,29 +290,104 @@ def _compare_table(rows: list[dict]) -> str:
     return "\n".join(lines) + "\n"
 
 
-def _row(j: dict) -> str:
+def _env_label(env: str, episode_length: int) -> str:
+    """A table's env cell; one whose episodes are not the paper preset's (200 steps) says so: horizon1000's
+    are 1000."""
     from olbo_jax import config
 
+    paper = config.preset_values("paper", env).get("episode_length", config.Config.episode_length)
+    return env if episode_length == paper else f"{env}, {episode_length}-step episodes"
+
+
+def _row(j: dict) -> str:
     def pm(v):
         return f"{v[0]:.1f} +- {v[1]:.1f}" if v else "-"
 
     reach = f"{j['steps_to_reach']:,} ({j['wall_to_reach_s']:.0f} s)" if j["steps_to_reach"] is not None else "not reached"
     best = f"{pm(j['best'])} at {j['best'][2]:,}" if j["best"] else "-"
-    # a row whose episodes are not the paper preset's (200 steps) says so: horizon1000's are 1000
-    paper = config.preset_values("paper", j["env"]).get("episode_length", config.Config.episode_length)
-    env = j["env"] if j["episode_length"] == paper else f"{j['env']}, {j['episode_length']}-step episodes"
-    return (f"| {env} | {j['curve']} | {j['seeds']} | {j['env_steps']:,} | {pm(j['final'])} | {best} | "
+    return (f"| {_env_label(j['env'], j['episode_length'])} | {j['curve']} | {j['seeds']} | {j['env_steps']:,} | {pm(j['final'])} | {best} | "
             f"{j['reach']:g}: {reach} | {j['wall_s']:.0f} | {j['card']} |")
 
 
+# The paper's claims (and the peer's question), each as a pair of curves named as in the table: the first
+# should beat the second. ``report`` tests each where both curves ran on one env at one episode length.
+CLAIMS = (
+    ("L1 loss beats MSE", "l1-mb-trpo", "mse-mb-trpo"),
+    ("L2 loss beats MSE", "l2-mb-trpo", "mse-mb-trpo"),
+    ("OLBO beats L1-MB-TRPO", "olbo", "l1-mb-trpo"),
+    ("OLBO, one CG per block, beats L1-MB-TRPO", "olbo olbo-block-cg", "l1-mb-trpo"),
+    ("L1-MB-TRPO beats MF-TRPO at equal samples", "l1-mb-trpo", "mf-trpo"),
+    ("OLBO beats MF-TRPO at equal samples", "olbo", "mf-trpo"),
+    ("D^G helps on the noisy env", "l1-mb-trpo dg_coef=0.001", "l1-mb-trpo dg_coef=0"),
+    ("L1-MB-TRPO beats Brax SAC", "l1-mb-trpo", SAC_CURVE),
+)
+# a claim's two curves are read at the last step both reached; a curve's point nearest it, within this part
+# of it, stands for it (MF-TRPO's stages are 28k steps, the model-based ones 30k)
+CLAIM_STEP_TOLERANCE = 0.1
+
+
+def claims(pool: dict[tuple[str, int, str], tuple]) -> list[dict]:
+    """Each of :data:`CLAIMS` wherever both its curves are in ``pool``, tested by Welch's t-test.
+
+    ``pool``: ``(env, episode_length, curve name) -> (job, env_steps [K], mean [K], std [K], seeds)``, the
+    std over seeds with ``ddof=0`` (as :func:`olbo_jax.plot.curves` gives it). Both curves are read at the
+    last step both reached (each at its point nearest it, within :data:`CLAIM_STEP_TOLERANCE` of it).
+    Welch's test (unequal variances, the sample stds) from those means and stds: scipy's, which jax
+    installs. Seeds are not paired: runs of one seed in two programs share nothing but the seed.
+    A row's ``p`` is two-sided; ``None`` where a curve has one seed or neither has any spread.
+    """
+    from scipy import stats
+
+    out = []
+    for claim, first, second in CLAIMS:
+        for (env, length, name), a in pool.items():
+            b = pool.get((env, length, second))
+            if name != first or b is None:
+                continue
+            at = min(a[1][-1], b[1][-1])
+            (ia, ib) = (int(np.argmin(np.abs(c[1] - at))) for c in (a, b))
+            if max(abs(a[1][ia] - at), abs(b[1][ib] - at)) > CLAIM_STEP_TOLERANCE * at:
+                continue
+            (ma, sa, na), (mb, sb, nb) = ((float(c[2][i]), float(c[3][i]), c[4]) for c, i in ((a, ia), (b, ib)))
+            # the standard error of the difference, from the sample stds (std**2 n / (n - 1))
+            se = math.sqrt(sa**2 / (na - 1) + sb**2 / (nb - 1)) if min(na, nb) > 1 else 0.0
+            p = None
+            if se > 0:
+                p = float(stats.ttest_ind_from_stats(ma, sa * math.sqrt(na / (na - 1)), na, mb, sb * math.sqrt(nb / (nb - 1)), nb,
+                                                     equal_var=False).pvalue)
+            out.append({"claim": claim, "env": env, "episode_length": length, "jobs": (a[0], b[0]),
+                        "steps": (int(a[1][ia]), int(b[1][ib])), "first": (ma, sa, na), "second": (mb, sb, nb),
+                        "difference": ma - mb, "standard_errors": (ma - mb) / se if p is not None else None, "p": p})
+    return out
+
+
+def _claims_table(rows: list[dict]) -> str:
+    """:func:`claims`' rows as markdown; a claim holds where its difference is positive at p < 0.05."""
+    lines = ["| claim | env | at steps | first | second | difference | standard errors (Welch) | p (two-sided) | verdict |",
+             "|---|---|---|---|---|---|---|---|---|"]
+    for r in rows:
+        env = _env_label(r["env"], r["episode_length"])
+        steps = f"{r['steps'][0]:,}" if r["steps"][0] == r["steps"][1] else f"{r['steps'][0]:,} / {r['steps'][1]:,}"
+        first, second = (f"{m:.1f} +- {s:.1f} ({n})" for m, s, n in (r["first"], r["second"]))
+        if r["p"] is None:
+            se, p, verdict = "-", "-", "untested (one seed, or no spread)"
+        else:
+            se, p = f"{r['standard_errors']:.2f}", f"{r['p']:.3f}"
+            verdict = "not separated" if r["p"] >= 0.05 else "holds" if r["difference"] > 0 else "reversed"
+        lines.append(f"| {r['claim']} | {env} | {steps} | {first} | {second} | {r['difference']:.1f} | {se} | {p} | {verdict} |")
+    return "\n".join(lines) + "\n"
+
+
 def report(root: Path, results: Path) -> list[dict]:
-    """Plots (one per figure and env), curves as CSV, ``table.md`` and ``summary.json`` under ``results``."""
+    """Plots (one per figure and env), curves as CSV, ``table.md``, ``claims.md`` (:func:`claims`) and
+    ``summary.json`` under ``results``."""
     from olbo_jax import plot
 
     results.mkdir(parents=True, exist_ok=True)
     table = ["| env | algo | seeds | env steps | final return | best return (at steps) | steps to reach (wall) | wall s | card |",
              "|---|---|---|---|---|---|---|---|---|"]
     summaries = []
+    pool: dict[tuple[str, int, str], tuple] = {}  # every curve, for the claims (a name's first job wins)
     for figure, prefix in PREFIX.items():
         curves = {d: plot.curves([d]) for d in sorted(root.glob(f"{prefix}*")) if (d / "metrics.jsonl").exists()}
         dirs = [d for d, c in curves.items() if any(len(x) for x, *_ in c.values())]
@@ -330,11 +413,15 @@ def report(root: Path, results: Path) -> list[dict]:
         for summary in [s for d in dirs for s in job_summaries(d, curves[d])] + peer:
             summaries.append(dict(summary, figure=figure))
             table.append(_row(summaries[-1]))
+            job_curves = extra if summary["job"].startswith(SAC_PREFIX) else curves[root / summary["job"]]
+            pool.setdefault((summary["env"], summary["episode_length"], summary["curve"]),
+                            (summary["job"], *job_curves[summary["label"]]))
     compare = horizon_comparison(root)
     if compare:
         (results / "horizon1000.md").write_text(_compare_table(compare))
         print(_compare_table(compare))
     (results / "table.md").write_text("\n".join(table) + "\n")
+    (results / "claims.md").write_text(_claims_table(claims(pool)))
     (results / "summary.json").write_text(json.dumps(summaries, indent=1) + "\n")
     print("\n".join(table))
     return summaries

@@ -209,3 +209,64 @@ def test_horizon_comparison_reads_mb_and_sac_at_50k_100k_200k(tmp_path):
     # its table row names the episodes, which are not the paper preset's
     assert config.episode_length != cfg.make_config("halfcheetah", "l1-mb-trpo", "paper").episode_length
     assert f"| halfcheetah, {config.episode_length}-step episodes | l1-mb-trpo |" in (tmp_path / "results" / "table.md").read_text()
+
+
+def test_claims_are_welch_tests_at_the_last_common_step(tmp_path):
+    """Made-up seeds against scipy's Welch test on the raw seeds: L1 against MSE (one program, 30k-step
+    stages) at 60k, L1 against MF-TRPO (28k-step stages) where MF-TRPO ends, at 56k against L1's 60k; a
+    one-seed curve is untested, and ``report`` writes the table."""
+    import json
+
+    import numpy as np
+    from scipy import stats
+
+    from olbo_jax import config as cfg
+
+    root = tmp_path / "runs"
+
+    def job(name, algo, step, values, seeds=(0, 1, 2), env="halfcheetah", **overrides):
+        config = cfg.make_config(env, algo, "smoke", seeds=seeds, **overrides)
+        d = root / name
+        d.mkdir(parents=True)
+        (d / "config.json").write_text(json.dumps({"config": config.to_json(), "sweepable": list(cfg.SWEEPABLE)}))
+        rows = [{**r, "stage": k, "env_steps": step * (k + 1), "eval_return": values(k, r), "time_stage": 1.0}
+                for k in range(2) for r in cfg.sweep_runs(config)]
+        (d / "metrics.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))
+
+    l1, mse, mf = [50.0, 58.0, 71.0], [40.0, 41.0, 45.0], [10.0, 30.0, 20.0]  # the last stage's, by seed
+    job("fig1-halfcheetah-mb-trpo", "mb-trpo", 30_000, lambda k, r: (l1 if r["model_loss"] == "l1" else mse)[r["seed"]] * k,
+        model_loss=("l1", "mse"))
+    job("fig1-halfcheetah-mf-trpo", "mf-trpo", 28_000, lambda k, r: mf[r["seed"]] * k)
+    job("fig1-swimmer-olbo", "olbo", 12_000, lambda k, r: 5.0, seeds=(0,), env="swimmer")
+    job("fig1-swimmer-mb-trpo", "mb-trpo", 12_000, lambda k, r: float(r["seed"]), env="swimmer", model_loss=("l1",))
+    figures.report(root, tmp_path / "results")
+    rows = {(r["claim"], r["env"]): r for r in figures.claims(_pool(root))}
+    vs_mse = rows["L1 loss beats MSE", "halfcheetah"]
+    ref = stats.ttest_ind(l1, mse, equal_var=False)
+    assert vs_mse["steps"] == (60_000, 60_000) and vs_mse["first"][2] == vs_mse["second"][2] == 3
+    assert np.isclose(vs_mse["difference"], np.mean(l1) - np.mean(mse))
+    assert np.isclose(vs_mse["standard_errors"], ref.statistic) and np.isclose(vs_mse["p"], ref.pvalue)
+    vs_mf = rows["L1-MB-TRPO beats MF-TRPO at equal samples", "halfcheetah"]
+    ref = stats.ttest_ind(l1, mf, equal_var=False)
+    assert vs_mf["steps"] == (60_000, 56_000) and np.isclose(vs_mf["p"], ref.pvalue)
+    one_seed = rows["OLBO beats L1-MB-TRPO", "swimmer"]
+    assert one_seed["p"] is None and one_seed["first"] == (5.0, 0.0, 1)
+    assert ("L2 loss beats MSE", "halfcheetah") not in rows  # no l2 curve ran
+    table = (tmp_path / "results" / "claims.md").read_text()
+    ref = stats.ttest_ind(l1, mse, equal_var=False)  # the smoke preset's 20-step episodes are named
+    assert (f"| L1 loss beats MSE | halfcheetah, 20-step episodes | 60,000 | 59.7 +- 8.7 (3) | 42.0 +- 2.2 (3) | 17.7 | "
+            f"{ref.statistic:.2f} | {ref.pvalue:.3f} |") in table
+    assert "| 60,000 / 56,000 |" in table and "untested (one seed, or no spread)" in table
+    verdict = "holds" if ref.pvalue < 0.05 else "not separated"
+    assert table.splitlines()[2].endswith(f"| {verdict} |")
+
+
+def _pool(root):
+    """What ``report`` pools for the claims, rebuilt from its summaries (one curve per env and name)."""
+    from olbo_jax import plot
+
+    pool = {}
+    for d in sorted(root.iterdir()):
+        for s in figures.job_summaries(d):
+            pool.setdefault((s["env"], s["episode_length"], s["curve"]), (s["job"], *plot.curves([d])[s["label"]]))
+    return pool
