@@ -18,7 +18,8 @@
 # horizon1000 1.0 @580" gives the figure whatever time the peer leaves of a 580 s call).
 # JAX's compilation cache (/tmp/jaxcache) comes back as $OUT/jaxcache.tgz after each command when it packs
 # to at most 24 MB; unpacked into .jaxcache/ (ignored by git) and carried in with .whl, it seeds the next
-# machine's, so a fresh machine's first stage skips XLA's compile (81 s to 30 s on an H100, benchmarks/RESULTS.md).
+# machine's, so a fresh machine's first stage may skip XLA's compile (81 s to 30 s on one warm H100,
+# benchmarks/RESULTS.md; across machines not measured yet).
 set -u
 # --foreground: the signal goes to Python alone, which stops at a stage boundary; sent to the whole
 # process group it also kills XLA's ptxas mid-compile, and the run dies with a JaxRuntimeError
