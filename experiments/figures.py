@@ -333,7 +333,9 @@ def claims(pool: dict[tuple[str, int, str], tuple]) -> list[dict]:
     std over seeds with ``ddof=0`` (as :func:`olbo_jax.plot.curves` gives it). Both curves are read at the
     last step both reached (each at its point nearest it, within :data:`CLAIM_STEP_TOLERANCE` of it).
     Welch's test (unequal variances, the sample stds) from those means and stds: scipy's, which jax
-    installs. Seeds are not paired: runs of one seed in two programs share nothing but the seed.
+    installs. Seeds are not paired: a seed's runs in two programs share nothing but the seed, and in one
+    program (the three losses) they share the first stage's exploration, a positive correlation that an
+    unpaired test leaves out, so it errs towards "not separated".
     A row's ``p`` is two-sided; ``None`` where a curve has one seed or neither has any spread.
     """
     from scipy import stats
