@@ -137,12 +137,20 @@ def job_summaries(run_dir: Path, curves: dict | None = None) -> list[dict]:
             continue
         out.append({
             "job": run_dir.name, "env": env, "algo": label.split(" (")[0], "label": label, "seeds": n,
-            "episode_length": meta["config"]["episode_length"],
+            "episode_length": meta["config"]["episode_length"], "warmup_steps": _warmup_steps(meta["config"]),
             "curve": _curve_name(label, env),
             "card": meta.get("device_kind", meta.get("devices", ["?"])[0]),
             **_curve_summary(x, mean, std, walls, REACH.get(env, float("inf"))),
         })
     return out
+
+
+def _warmup_steps(config: dict) -> int:
+    """The real env steps of an OLBO run's L1-MB-TRPO warm-up stages (0 for the other algorithms): up to
+    there its curve is L1-MB-TRPO's, so no claim about OLBO is read there."""
+    if config["algo"] != "olbo":
+        return 0
+    return config["warmup_stages"] * config["episodes_per_stage"] * config["episode_length"]
 
 
 def _curve_name(label: str, env: str) -> str:
@@ -250,7 +258,7 @@ def sac_summary(root: Path) -> list[dict]:
     x, mean, std, n = sac[SAC_LABEL]
     return [{
         "job": f"{SAC_PREFIX}*", "env": SAC_ENV, "algo": SAC_LABEL.split(" (")[0], "label": SAC_LABEL, "seeds": n,
-        "episode_length": runs[0][0].get("episode_length", SAC_EPISODE_LENGTH),
+        "episode_length": runs[0][0].get("episode_length", SAC_EPISODE_LENGTH), "warmup_steps": 0,
         "curve": SAC_CURVE,
         "card": _card(runs[0][0].get("card", "?"), _sac_concurrent(runs)),
         **_curve_summary(x, mean, std, sac[SAC_LABEL + " wall"][1], REACH[SAC_ENV]),
@@ -326,11 +334,19 @@ CLAIMS = (
 CLAIM_STEP_TOLERANCE = 0.1
 
 
+def pool_curve(pool: dict, summary: dict, job_curves: dict) -> None:
+    """Adds a table row's curve (``summary``, of :func:`job_summaries` or :func:`sac_summary`; its job's
+    ``curves``) to :func:`claims`' ``pool``, unless a curve of that env, episode length and name is in it."""
+    pool.setdefault((summary["env"], summary["episode_length"], summary["curve"]),
+                    (summary["job"], *job_curves[summary["label"]], summary["warmup_steps"]))
+
+
 def claims(pool: dict[tuple[str, int, str], tuple]) -> list[dict]:
     """Each of :data:`CLAIMS` wherever both its curves are in ``pool``, tested by Welch's t-test.
 
-    ``pool``: ``(env, episode_length, curve name) -> (job, env_steps [K], mean [K], std [K], seeds)``, the
-    std over seeds with ``ddof=0`` (as :func:`olbo_jax.plot.curves` gives it). Both curves are read at the
+    ``pool``: ``(env, episode_length, curve name) -> (job, env_steps [K], mean [K], std [K], seeds,
+    warm-up steps)``, the std over seeds with ``ddof=0`` (as :func:`olbo_jax.plot.curves` gives it); a
+    claim read where either curve is still in OLBO's L1 warm-up (:func:`_warmup_steps`) is left untested. Both curves are read at the
     last step both reached (each at its point nearest it, within :data:`CLAIM_STEP_TOLERANCE` of it).
     Welch's test (unequal variances, the sample stds) from those means and stds: scipy's, which jax
     installs. Seeds are not paired: a seed's runs in two programs share nothing but the seed, and in one
@@ -354,12 +370,14 @@ def claims(pool: dict[tuple[str, int, str], tuple]) -> list[dict]:
             # the standard error of the difference, from the sample stds (std**2 n / (n - 1))
             se = math.sqrt(sa**2 / (na - 1) + sb**2 / (nb - 1)) if min(na, nb) > 1 else 0.0
             p = None
-            if se > 0:
+            warmup = max(a[1][ia] <= a[5], b[1][ib] <= b[5])
+            if se > 0 and not warmup:
                 p = float(stats.ttest_ind_from_stats(ma, sa * math.sqrt(na / (na - 1)), na, mb, sb * math.sqrt(nb / (nb - 1)), nb,
                                                      equal_var=False).pvalue)
             out.append({"claim": claim, "env": env, "episode_length": length, "jobs": (a[0], b[0]),
                         "steps": (int(a[1][ia]), int(b[1][ib])), "first": (ma, sa, na), "second": (mb, sb, nb),
-                        "difference": ma - mb, "standard_errors": (ma - mb) / se if p is not None else None, "p": p})
+                        "difference": ma - mb, "standard_errors": (ma - mb) / se if p is not None else None, "p": p,
+                        "warmup": bool(warmup)})
     return out
 
 
@@ -372,7 +390,8 @@ def _claims_table(rows: list[dict]) -> str:
         steps = f"{r['steps'][0]:,}" if r["steps"][0] == r["steps"][1] else f"{r['steps'][0]:,} / {r['steps'][1]:,}"
         first, second = (f"{m:.1f} +- {s:.1f} ({n})" for m, s, n in (r["first"], r["second"]))
         if r["p"] is None:
-            se, p, verdict = "-", "-", "untested (one seed, or no spread)"
+            se, p = "-", "-"
+            verdict = "untested: OLBO still in its L1 warm-up" if r["warmup"] else "untested (one seed, or no spread)"
         else:
             se, p = f"{r['standard_errors']:.2f}", f"{r['p']:.3f}"
             verdict = "not separated" if r["p"] >= 0.05 else "holds" if r["difference"] > 0 else "reversed"
@@ -415,9 +434,7 @@ def report(root: Path, results: Path) -> list[dict]:
         for summary in [s for d in dirs for s in job_summaries(d, curves[d])] + peer:
             summaries.append(dict(summary, figure=figure))
             table.append(_row(summaries[-1]))
-            job_curves = extra if summary["job"].startswith(SAC_PREFIX) else curves[root / summary["job"]]
-            pool.setdefault((summary["env"], summary["episode_length"], summary["curve"]),
-                            (summary["job"], *job_curves[summary["label"]]))
+            pool_curve(pool, summary, extra if summary["job"].startswith(SAC_PREFIX) else curves[root / summary["job"]])
     compare = horizon_comparison(root)
     if compare:
         (results / "horizon1000.md").write_text(_compare_table(compare))

@@ -214,7 +214,7 @@ def test_horizon_comparison_reads_mb_and_sac_at_50k_100k_200k(tmp_path):
 def test_claims_are_welch_tests_at_the_last_common_step(tmp_path):
     """Made-up seeds against scipy's Welch test on the raw seeds: L1 against MSE (one program, 30k-step
     stages) at 60k, L1 against MF-TRPO (28k-step stages) where MF-TRPO ends, at 56k against L1's 60k; a
-    one-seed curve is untested, and ``report`` writes the table."""
+    one-seed curve is untested, and so is OLBO in its L1 warm-up; ``report`` writes the table."""
     import json
 
     import numpy as np
@@ -237,8 +237,13 @@ def test_claims_are_welch_tests_at_the_last_common_step(tmp_path):
     job("fig1-halfcheetah-mb-trpo", "mb-trpo", 30_000, lambda k, r: (l1 if r["model_loss"] == "l1" else mse)[r["seed"]] * k,
         model_loss=("l1", "mse"))
     job("fig1-halfcheetah-mf-trpo", "mf-trpo", 28_000, lambda k, r: mf[r["seed"]] * k)
-    job("fig1-swimmer-olbo", "olbo", 12_000, lambda k, r: 5.0, seeds=(0,), env="swimmer")
-    job("fig1-swimmer-mb-trpo", "mb-trpo", 12_000, lambda k, r: float(r["seed"]), env="swimmer", model_loss=("l1",))
+    # OLBO's 2 stages both its warm-up's; the stages' steps are the smoke preset's own
+    olbo = cfg.make_config("swimmer", "olbo", "smoke", warmup_stages=2)
+    per_stage = olbo.episodes_per_stage * olbo.episode_length
+    job("fig1-swimmer-olbo", "olbo", per_stage, lambda k, r: 5.0 + r["seed"], env="swimmer", warmup_stages=2)
+    job("fig1-swimmer-mb-trpo", "mb-trpo", per_stage, lambda k, r: float(r["seed"]), env="swimmer", model_loss=("l1",))
+    job("fig2-noisy-l1-dg", "l1-mb-trpo", 30_000, lambda k, r: 1.0 + r["dg_coef"], seeds=(0,), env="noisy-halfcheetah",
+        dg_coef=(0.0, 1e-3))
     figures.report(root, tmp_path / "results")
     rows = {(r["claim"], r["env"]): r for r in figures.claims(_pool(root))}
     vs_mse = rows["L1 loss beats MSE", "halfcheetah"]
@@ -249,24 +254,28 @@ def test_claims_are_welch_tests_at_the_last_common_step(tmp_path):
     vs_mf = rows["L1-MB-TRPO beats MF-TRPO at equal samples", "halfcheetah"]
     ref = stats.ttest_ind(l1, mf, equal_var=False)
     assert vs_mf["steps"] == (60_000, 56_000) and np.isclose(vs_mf["p"], ref.pvalue)
-    one_seed = rows["OLBO beats L1-MB-TRPO", "swimmer"]
-    assert one_seed["p"] is None and one_seed["first"] == (5.0, 0.0, 1)
+    one_seed = rows["D^G helps on the noisy env", "noisy-halfcheetah"]
+    assert one_seed["p"] is None and one_seed["first"] == (1.001, 0.0, 1) and not one_seed["warmup"]
+    warmup = rows["OLBO beats L1-MB-TRPO", "swimmer"]
+    assert warmup["steps"] == (2 * per_stage, 2 * per_stage) and warmup["p"] is None and warmup["warmup"]
+    assert warmup["first"] == (6.0, np.std([5.0, 6.0, 7.0]), 3)
     assert ("L2 loss beats MSE", "halfcheetah") not in rows  # no l2 curve ran
     table = (tmp_path / "results" / "claims.md").read_text()
     ref = stats.ttest_ind(l1, mse, equal_var=False)  # the smoke preset's 20-step episodes are named
     assert (f"| L1 loss beats MSE | halfcheetah, 20-step episodes | 60,000 | 59.7 +- 8.7 (3) | 42.0 +- 2.2 (3) | 17.7 | "
             f"{ref.statistic:.2f} | {ref.pvalue:.3f} |") in table
     assert "| 60,000 / 56,000 |" in table and "untested (one seed, or no spread)" in table
+    assert "untested: OLBO still in its L1 warm-up" in table
     verdict = "holds" if ref.pvalue < 0.05 else "not separated"
     assert table.splitlines()[2].endswith(f"| {verdict} |")
 
 
 def _pool(root):
-    """What ``report`` pools for the claims, rebuilt from its summaries (one curve per env and name)."""
+    """What ``report`` pools for the claims, from the folders' summaries (one curve per env and name)."""
     from olbo_jax import plot
 
     pool = {}
     for d in sorted(root.iterdir()):
         for s in figures.job_summaries(d):
-            pool.setdefault((s["env"], s["episode_length"], s["curve"]), (s["job"], *plot.curves([d])[s["label"]]))
+            figures.pool_curve(pool, s, plot.curves([d]))
     return pool
