@@ -358,26 +358,25 @@ def claims(pool: dict[tuple[str, int, str], tuple]) -> list[dict]:
 
     out = []
     for claim, first, second in CLAIMS:
-        for (env, length, name), a in pool.items():
-            b = pool.get((env, length, second))
-            if name != first or b is None:
+        for env, length in [(env, length) for env, length, name in pool if name == first]:
+            a, b = pool[env, length, first], pool.get((env, length, second))
+            if b is None:
                 continue
             at = min(a[1][-1], b[1][-1])
             (ia, ib) = (int(np.argmin(np.abs(c[1] - at))) for c in (a, b))
             if max(abs(a[1][ia] - at), abs(b[1][ib] - at)) > CLAIM_STEP_TOLERANCE * at:
                 continue
             (ma, sa, na), (mb, sb, nb) = ((float(c[2][i]), float(c[3][i]), c[4]) for c, i in ((a, ia), (b, ib)))
-            # the standard error of the difference, from the sample stds (std**2 n / (n - 1))
-            se = math.sqrt(sa**2 / (na - 1) + sb**2 / (nb - 1)) if min(na, nb) > 1 else 0.0
-            p = None
-            warmup = max(a[1][ia] <= a[5], b[1][ib] <= b[5])
-            if se > 0 and not warmup:
-                p = float(stats.ttest_ind_from_stats(ma, sa * math.sqrt(na / (na - 1)), na, mb, sb * math.sqrt(nb / (nb - 1)), nb,
-                                                     equal_var=False).pvalue)
+            warmup = bool(a[1][ia] <= a[5] or b[1][ib] <= b[5])
+            t = p = None
+            if min(na, nb) > 1 and sa + sb > 0 and not warmup:
+                # the sample stds from the population ones (std * sqrt(n / (n - 1))); t is the difference in
+                # standard errors of it
+                t, p = map(float, stats.ttest_ind_from_stats(ma, sa * math.sqrt(na / (na - 1)), na,
+                                                             mb, sb * math.sqrt(nb / (nb - 1)), nb, equal_var=False))
             out.append({"claim": claim, "env": env, "episode_length": length, "jobs": (a[0], b[0]),
                         "steps": (int(a[1][ia]), int(b[1][ib])), "first": (ma, sa, na), "second": (mb, sb, nb),
-                        "difference": ma - mb, "standard_errors": (ma - mb) / se if p is not None else None, "p": p,
-                        "warmup": bool(warmup)})
+                        "difference": ma - mb, "standard_errors": t, "p": p, "warmup": warmup})
     return out
 
 
@@ -430,11 +429,11 @@ def report(root: Path, results: Path) -> list[dict]:
                 for label, (x, mean, std, n) in job_curves.items():
                     for xi, mi, si in zip(x, mean, std):
                         w.writerow([job, label, int(xi), f"{mi:.4f}", f"{si:.4f}", n])
-        peer = sac_summary(root) if figure == "horizon1000" else []
-        for summary in [s for d in dirs for s in job_summaries(d, curves[d])] + peer:
+        peer = [(s, extra) for s in sac_summary(root)] if figure == "horizon1000" else []
+        for summary, job_curves in [(s, curves[d]) for d in dirs for s in job_summaries(d, curves[d])] + peer:
             summaries.append(dict(summary, figure=figure))
             table.append(_row(summaries[-1]))
-            pool_curve(pool, summary, extra if summary["job"].startswith(SAC_PREFIX) else curves[root / summary["job"]])
+            pool_curve(pool, summary, job_curves)
     compare = horizon_comparison(root)
     if compare:
         (results / "horizon1000.md").write_text(_compare_table(compare))
