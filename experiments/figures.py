@@ -47,10 +47,12 @@ FIGURES = {
     # HalfCheetah; with block CG, 13 % at 1 and 91 % at 100 (experiments/RESULTS.md, measured on the CPU).
     # 3 joint stages after the 3 warm-up ones, against figure1's l1-mb-trpo and olbo
     # With it OLBO beat L1 to 180k (2 seeds a weight, experiments/RESULTS.md); the second job is the claim's
-    # test at Figure 1's size: 5 seeds at W = 1 over the paper's 24 stages (run it with --jobs, over calls)
+    # test at Figure 1's size: 5 seeds at W = 1 over the paper's 24 stages (run it with --jobs, over calls);
+    # the third asks the same on Swimmer, where the paper's OLBO did not separate from L1
     "olbo-block-cg": [("abl-halfcheetah-olbo-block-cg", "halfcheetah", "olbo", 2, 6,
                        {"olbo_block_cg": True, "olbo_model_kl_weight": (1.0, 100.0)}),
-                      ("abl-halfcheetah-olbo-block-cg-5-seeds", "halfcheetah", "olbo", 5, 24, {"olbo_block_cg": True})],
+                      ("abl-halfcheetah-olbo-block-cg-5-seeds", "halfcheetah", "olbo", 5, 24, {"olbo_block_cg": True}),
+                      ("abl-swimmer-olbo-block-cg", "swimmer", "olbo", 5, 14, {"olbo_block_cg": True})],
     # not a figure of the paper either: L1-MB-TRPO with imagined states unbounded (the paper's, its own
     # control here) and bounded at 10 stds of the data (--imagine-obs-bound); a few imagined trajectories of
     # some seeds reach 2,000 stds (experiments/RESULTS.md). 3 seeds each, 6 stages
@@ -65,13 +67,14 @@ FIGURES = {
          {"dg_coef": (1e-3,), "dg_max_weight": (0.0,), "imagine_obs_bound": (10.0,)}),
     ],
 }
-# a figure's run folders are those under --root named with its prefix (jobs of earlier layouts too)
-PREFIX = {"figure1": "fig1-", "figure2": "fig2-", "horizon1000": "h1000-",
-          "olbo-block-cg": "abl-halfcheetah-olbo-block-cg", "obs-bound": "abl-halfcheetah-l1-obs-bound",
-          "dg-bounded": "abl-noisy-l1-dg-bounded"}
+# a figure's run folders are those under --root named with one of its prefixes (jobs of earlier layouts too)
+PREFIX = {"figure1": ("fig1-",), "figure2": ("fig2-",), "horizon1000": ("h1000-",),
+          "olbo-block-cg": ("abl-halfcheetah-olbo-block-cg", "abl-swimmer-olbo-block-cg"),
+          "obs-bound": ("abl-halfcheetah-l1-obs-bound",), "dg-bounded": ("abl-noisy-l1-dg-bounded",)}
 # runs of other figures drawn in a figure's plots as its reference (the ablations against the paper's
 # figures; a curve's label names its non-default settings, so the two never merge)
-REFERENCE = {"olbo-block-cg": ("fig1-halfcheetah-mb-trpo", "fig1-halfcheetah-olbo"), "dg-bounded": ("fig2-noisy-l1-dg",)}
+REFERENCE = {"olbo-block-cg": ("fig1-halfcheetah-mb-trpo", "fig1-halfcheetah-olbo", "fig1-swimmer-mb-trpo", "fig1-swimmer-olbo"),
+             "dg-bounded": ("fig2-noisy-l1-dg",)}
 
 
 def run(figure: str, root: Path, budget: float, fraction: float = 1.0, jobs: tuple[str, ...] = ()) -> int:
@@ -225,7 +228,7 @@ def horizon_comparison(root: Path) -> list[dict]:
     from olbo_jax import plot, runlog
 
     out = []
-    for run_dir in sorted(root.glob(f"{PREFIX['horizon1000']}*")):
+    for run_dir in sorted(d for p in PREFIX["horizon1000"] for d in root.glob(f"{p}*")):
         if not (run_dir / "metrics.jsonl").exists():
             continue
         walls = _job_walls(run_dir)
@@ -408,8 +411,9 @@ def report(root: Path, results: Path) -> list[dict]:
              "|---|---|---|---|---|---|---|---|---|"]
     summaries = []
     pool: dict[tuple[str, int, str], tuple] = {}  # every curve, for the claims (a name's first job wins)
-    for figure, prefix in PREFIX.items():
-        curves = {d: plot.curves([d]) for d in sorted(root.glob(f"{prefix}*")) if (d / "metrics.jsonl").exists()}
+    for figure, prefixes in PREFIX.items():
+        found = sorted(d for p in prefixes for d in root.glob(f"{p}*"))
+        curves = {d: plot.curves([d]) for d in found if (d / "metrics.jsonl").exists()}
         dirs = [d for d, c in curves.items() if any(len(x) for x, *_ in c.values())]
         if not dirs:
             continue

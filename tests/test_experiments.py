@@ -82,6 +82,8 @@ def test_every_job_of_every_figure_is_a_valid_paper_config(tmp_path, monkeypatch
     assert ablation.olbo_block_cg and ablation.olbo_model_kl_weight == (1.0, 100.0) and ablation.sweep_size == 4
     five = configs["abl-halfcheetah-olbo-block-cg-5-seeds"]
     assert five.olbo_block_cg and five.olbo_model_kl_weight == (1.0,) and five.sweep_size == 5
+    swimmer = configs["abl-swimmer-olbo-block-cg"]
+    assert swimmer.env == "swimmer" and swimmer.olbo_block_cg and swimmer.sweep_size == 5
     bound = configs["abl-halfcheetah-l1-obs-bound"]
     assert bound.imagine_obs_bound == (0.0, 10.0) and bound.algo == "l1-mb-trpo" and bound.sweep_size == 6
     dg, mean_term = configs["abl-noisy-l1-dg-bounded"], configs["abl-noisy-l1-dg-bounded-mean-term"]
@@ -90,8 +92,8 @@ def test_every_job_of_every_figure_is_a_valid_paper_config(tmp_path, monkeypatch
     assert {c.stages for c in (dg, mean_term)} == {1} and configs["fig2-noisy-l1-dg"].dg_max_weight == (1.0,)
     # no figure's runs are globbed into another's by its prefix
     names = [name for jobs in figures.FIGURES.values() for name, *_ in jobs]
-    for figure, prefix in figures.PREFIX.items():
-        assert {n for n in names if n.startswith(prefix)} == {name for name, *_ in figures.FIGURES[figure]}
+    for figure, prefixes in figures.PREFIX.items():
+        assert {n for n in names if n.startswith(prefixes)} == {name for name, *_ in figures.FIGURES[figure]}
 
 
 def _fake_run(root, name, env, algo, returns=(0.0, 1.0), **overrides):
