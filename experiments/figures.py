@@ -77,6 +77,11 @@ REFERENCE = {"olbo-block-cg": ("fig1-halfcheetah-mb-trpo", "fig1-halfcheetah-olb
              "dg-bounded": ("fig2-noisy-l1-dg",)}
 
 
+def figure_dirs(root: Path, figure: str) -> list[Path]:
+    """The run folders under ``root`` named with one of ``figure``'s prefixes (:data:`PREFIX`), sorted."""
+    return sorted({d for p in PREFIX[figure] for d in root.glob(f"{p}*")})
+
+
 def run(figure: str, root: Path, budget: float, fraction: float = 1.0, jobs: tuple[str, ...] = ()) -> int:
     """Trains ``figure``'s jobs (those named in ``jobs``, or all) in order, each to
     ``ceil(fraction * stages)`` stages, until ``budget`` s.
@@ -228,7 +233,7 @@ def horizon_comparison(root: Path) -> list[dict]:
     from olbo_jax import plot, runlog
 
     out = []
-    for run_dir in sorted(d for p in PREFIX["horizon1000"] for d in root.glob(f"{p}*")):
+    for run_dir in figure_dirs(root, "horizon1000"):
         if not (run_dir / "metrics.jsonl").exists():
             continue
         walls = _job_walls(run_dir)
@@ -411,9 +416,8 @@ def report(root: Path, results: Path) -> list[dict]:
              "|---|---|---|---|---|---|---|---|---|"]
     summaries = []
     pool: dict[tuple[str, int, str], tuple] = {}  # every curve, for the claims (a name's first job wins)
-    for figure, prefixes in PREFIX.items():
-        found = sorted(d for p in prefixes for d in root.glob(f"{p}*"))
-        curves = {d: plot.curves([d]) for d in found if (d / "metrics.jsonl").exists()}
+    for figure in PREFIX:
+        curves = {d: plot.curves([d]) for d in figure_dirs(root, figure) if (d / "metrics.jsonl").exists()}
         dirs = [d for d, c in curves.items() if any(len(x) for x, *_ in c.values())]
         if not dirs:
             continue

@@ -133,7 +133,7 @@ def test_runs_that_differ_in_a_fixed_setting_are_two_curves(tmp_path):
 
 
 def test_report_draws_a_figures_reference_runs_in_its_plot_only(tmp_path, monkeypatch):
-    """The ablation's plot carries Figure 1's HalfCheetah curves; its table and CSV hold its own runs."""
+    """The ablation's plot of each env carries that env's Figure 1 curves; its table and CSV hold its own runs."""
     from olbo_jax import plot
 
     def fake_run(name, env, algo, **overrides):
@@ -142,14 +142,16 @@ def test_report_draws_a_figures_reference_runs_in_its_plot_only(tmp_path, monkey
     fake_run("abl-halfcheetah-olbo-block-cg", "halfcheetah", "olbo", olbo_block_cg=True, olbo_model_kl_weight=(1.0, 100.0))
     fake_run("fig1-halfcheetah-olbo", "halfcheetah", "olbo")
     fake_run("fig1-swimmer-olbo", "swimmer", "olbo")
+    fake_run("abl-swimmer-olbo-block-cg", "swimmer", "olbo", olbo_block_cg=True)
     drawn = {}
     real_plot = plot.plot_runs
     monkeypatch.setattr(plot, "plot_runs", lambda dirs, output, **kw: drawn.setdefault(output.name, [d.name for d in dirs]) and real_plot(dirs, output=output, **kw))
     summaries = figures.report(tmp_path / "runs", tmp_path / "results")
     assert drawn["olbo-block-cg-halfcheetah.png"] == ["abl-halfcheetah-olbo-block-cg", "fig1-halfcheetah-olbo"]
+    assert drawn["olbo-block-cg-swimmer.png"] == ["abl-swimmer-olbo-block-cg", "fig1-swimmer-olbo"]
     assert drawn["figure1-swimmer.png"] == ["fig1-swimmer-olbo"]
     ablation = [s for s in summaries if s["figure"] == "olbo-block-cg"]
-    assert len(ablation) == 2 and {s["job"] for s in ablation} == {"abl-halfcheetah-olbo-block-cg"}
+    assert len(ablation) == 3 and {s["job"] for s in ablation} == {"abl-halfcheetah-olbo-block-cg", "abl-swimmer-olbo-block-cg"}
     assert (tmp_path / "results" / "olbo-block-cg-halfcheetah.png").stat().st_size > 0
 
 
