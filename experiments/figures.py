@@ -82,6 +82,13 @@ def figure_dirs(root: Path, figure: str) -> list[Path]:
     return sorted({d for p in PREFIX[figure] for d in root.glob(f"{p}*")})
 
 
+def _run_env(run_dir: Path) -> str:
+    """The env a run folder's ``config.json`` names."""
+    from olbo_jax import runlog
+
+    return json.loads((run_dir / runlog.CONFIG_FILE).read_text())["config"]["env"]
+
+
 def run(figure: str, root: Path, budget: float, fraction: float = 1.0, jobs: tuple[str, ...] = ()) -> int:
     """Trains ``figure``'s jobs (those named in ``jobs``, or all) in order, each to
     ``ceil(fraction * stages)`` stages, until ``budget`` s.
@@ -423,11 +430,11 @@ def report(root: Path, results: Path) -> list[dict]:
             continue
         by_env: dict[str, list[Path]] = {}
         for d in dirs:
-            by_env.setdefault(json.loads((d / "config.json").read_text())["config"]["env"], []).append(d)
-        refs = [root / r for r in REFERENCE.get(figure, ()) if (root / r / "metrics.jsonl").exists()]
+            by_env.setdefault(_run_env(d), []).append(d)
+        refs = {root / r: _run_env(root / r) for r in REFERENCE.get(figure, ()) if (root / r / "metrics.jsonl").exists()}
         extra = {k: v for k, v in sac_curve(root).items() if k == SAC_LABEL} if figure == "horizon1000" else {}
         for env, env_dirs in by_env.items():
-            env_refs = [r for r in refs if json.loads((r / "config.json").read_text())["config"]["env"] == env]
+            env_refs = [r for r, ref_env in refs.items() if ref_env == env]
             plot.plot_runs(env_dirs + env_refs, output=results / f"{figure}-{env}.png", extra=extra)
         with open(results / f"{figure}.csv", "w", newline="") as f:
             w = csv.writer(f)
