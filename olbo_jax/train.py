@@ -2,7 +2,7 @@
 
 Layout of a run folder ``DIR``::
 
-    DIR/config.json      the resolved config, versions, devices (written before anything compiles)
+    DIR/config.json      the resolved config, versions, host CPU, devices (written before anything compiles)
     DIR/metrics.jsonl    one line per run (seed x hyperparameters) per stage
     DIR/final_eval.jsonl eval_with_collect only: one line per run, the final policy's eval_return
     DIR/checkpoints/N/   orbax checkpoints of the whole sweep state after N stages (the last K kept)
@@ -46,6 +46,19 @@ def versions() -> dict[str, str]:
         "mujoco": mujoco.__version__,
         "python": platform.python_version(),
     }
+
+
+def host() -> dict[str, Any]:
+    """The machine a run's process ran on: XLA compiles for the host CPU's instruction set, so a CPU run
+    repeats bit for bit only on the same kind of CPU (seen: the same seed's first stage differed between
+    two CPU machines, experiments/RESULTS.md), and a CPU time compares only on the same model."""
+    cpu = platform.processor()
+    try:
+        with open("/proc/cpuinfo") as f:
+            cpu = next((line.split(":", 1)[1].strip() for line in f if line.startswith("model name")), cpu)
+    except OSError:
+        pass
+    return {"machine": platform.machine(), "cpu": cpu, "cpu_count": os.cpu_count()}
 
 
 def _config_mismatch(saved: Config, wanted: Config) -> list[str]:
@@ -206,7 +219,8 @@ def train(
         if not resume:
             runlog.write_json_atomic(
                 out / runlog.CONFIG_FILE,
-                {"config": config.to_json(), "versions": versions(), "devices": [str(d) for d in sweep.devices], "device_kind": sweep.devices[0].device_kind,
+                {"config": config.to_json(), "versions": versions(), "host": host(),
+                 "devices": [str(d) for d in sweep.devices], "device_kind": sweep.devices[0].device_kind,
                  "runs": sweep.runs, "sweepable": list(SWEEPABLE),
                  "process": {"index": process_index, "count": process_count}},
             )

@@ -47,6 +47,7 @@ def test_each_algorithm_trains_and_writes_its_files(smoke_run, algo):
     meta = json.loads((out / "config.json").read_text())
     assert meta["config"]["algo"] == algo and meta["config"]["env"] == "swimmer"
     assert set(meta["versions"]) >= {"jax", "mujoco", "olbo_jax"}
+    assert meta["host"]["cpu"] and meta["host"]["cpu_count"] >= 1
     assert meta["devices"]
     rows = metrics(out)
     assert [r["stage"] for r in rows] == [0, 1]
