@@ -58,7 +58,8 @@ def host() -> dict[str, Any]:
             cpu = next((line.split(":", 1)[1].strip() for line in f if line.startswith("model name")), cpu)
     except OSError:
         pass
-    return {"machine": platform.machine(), "cpu": cpu, "cpu_count": os.cpu_count()}
+    # aarch64's /proc/cpuinfo has no model name and platform.processor() is often empty on Linux
+    return {"machine": platform.machine(), "cpu": cpu or platform.machine() or "unknown", "cpu_count": os.cpu_count()}
 
 
 def _config_mismatch(saved: Config, wanted: Config) -> list[str]:
