@@ -82,13 +82,6 @@ def figure_dirs(root: Path, figure: str) -> list[Path]:
     return sorted({d for p in PREFIX[figure] for d in root.glob(f"{p}*")})
 
 
-def _run_env(run_dir: Path) -> str:
-    """The env a run folder's ``config.json`` names."""
-    from olbo_jax import runlog
-
-    return json.loads((run_dir / runlog.CONFIG_FILE).read_text())["config"]["env"]
-
-
 def run(figure: str, root: Path, budget: float, fraction: float = 1.0, jobs: tuple[str, ...] = ()) -> int:
     """Trains ``figure``'s jobs (those named in ``jobs``, or all) in order, each to
     ``ceil(fraction * stages)`` stages, until ``budget`` s.
@@ -143,7 +136,7 @@ def job_summaries(run_dir: Path, curves: dict | None = None) -> list[dict]:
     """
     from olbo_jax import plot, runlog
 
-    meta = json.loads((run_dir / runlog.CONFIG_FILE).read_text())
+    meta = runlog.read_config(run_dir)
     env = meta["config"]["env"]
     walls = _job_walls(run_dir)
     out = []
@@ -244,7 +237,7 @@ def horizon_comparison(root: Path) -> list[dict]:
         if not (run_dir / "metrics.jsonl").exists():
             continue
         walls = _job_walls(run_dir)
-        card = json.loads((run_dir / runlog.CONFIG_FILE).read_text()).get("device_kind", "?")
+        card = runlog.read_config(run_dir).get("device_kind", "?")
         for label, (x, mean, std, n) in plot.curves([run_dir]).items():
             out.append(_compare(label, x, mean, std, n, walls[: len(x)], card, (1, 1)))
     runs = _sac_runs(root)
@@ -416,7 +409,7 @@ def _claims_table(rows: list[dict]) -> str:
 def report(root: Path, results: Path) -> list[dict]:
     """Plots (one per figure and env), curves as CSV, ``table.md``, ``claims.md`` (:func:`claims`) and
     ``summary.json`` under ``results``."""
-    from olbo_jax import plot
+    from olbo_jax import plot, runlog
 
     results.mkdir(parents=True, exist_ok=True)
     table = ["| env | algo | seeds | env steps | final return | best return (at steps) | steps to reach (wall) | wall s | card |",
@@ -430,8 +423,9 @@ def report(root: Path, results: Path) -> list[dict]:
             continue
         by_env: dict[str, list[Path]] = {}
         for d in dirs:
-            by_env.setdefault(_run_env(d), []).append(d)
-        refs = {root / r: _run_env(root / r) for r in REFERENCE.get(figure, ()) if (root / r / "metrics.jsonl").exists()}
+            by_env.setdefault(runlog.read_config(d)["config"]["env"], []).append(d)
+        refs = {root / r: runlog.read_config(root / r)["config"]["env"]
+                for r in REFERENCE.get(figure, ()) if (root / r / "metrics.jsonl").exists()}
         extra = {k: v for k, v in sac_curve(root).items() if k == SAC_LABEL} if figure == "horizon1000" else {}
         for env, env_dirs in by_env.items():
             env_refs = [r for r, ref_env in refs.items() if ref_env == env]

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import dataclasses
-import json
 from collections import defaultdict
 from pathlib import Path
 from typing import Sequence
@@ -34,7 +33,7 @@ def curves(
         config_path = run_dir / runlog.CONFIG_FILE
         if not config_path.exists():
             raise RunDirError(f"{run_dir} holds no run (no {runlog.CONFIG_FILE})")
-        meta = json.loads(config_path.read_text())
+        meta = runlog.read_config(run_dir)
         config, sweepable = meta["config"], meta.get("sweepable", [])
         shown = _shown_settings(config, sweepable)
         last: dict[tuple[str, int], int] = {}  # (label, seed) -> its last stage in this folder

@@ -34,6 +34,11 @@ def holds_run(out: Path) -> bool:
     return any((out / name).exists() for name in (CONFIG_FILE, METRICS_FILE, CHECKPOINT_DIR))
 
 
+def read_config(out: Path) -> dict[str, Any]:
+    """The parsed ``config.json`` of the run in ``out``: ``config``, ``versions``, ``host``, ``devices``..."""
+    return json.loads((out / CONFIG_FILE).read_text())
+
+
 def check_writable(out: Path) -> None:
     """Raises :class:`RunDirError` unless ``out`` exists (or can be made) and takes a file; writes nothing."""
     probe_parent = out

@@ -14,7 +14,6 @@ without ``resume``; ``resume`` without a run, or with a config that contradicts 
 from __future__ import annotations
 
 import dataclasses
-import json
 import os
 import platform
 import signal
@@ -78,7 +77,7 @@ def prepare_run_dir(config: Config, out: Path, *, resume: bool) -> None:
         if not runlog.holds_run(out) or not (out / runlog.CONFIG_FILE).exists():
             raise RunDirError(f"--resume: {out} holds no run to resume")
         try:
-            saved = Config.from_json(json.loads((out / runlog.CONFIG_FILE).read_text())["config"])
+            saved = Config.from_json(runlog.read_config(out)["config"])
         except (OSError, ValueError, KeyError, TypeError) as err:
             raise RunDirError(f"--resume: cannot read {out / runlog.CONFIG_FILE} ({err})") from None
         diffs = _config_mismatch(saved, config)
