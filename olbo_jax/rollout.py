@@ -57,6 +57,23 @@ def ou_step(x: jax.Array, key: jax.Array, theta: jax.Array, sigma: jax.Array) ->
     return decay * x + scale * jax.random.normal(key, x.shape, x.dtype)
 
 
+def _batched_like(key: jax.Array, tree: PyTree) -> PyTree:
+    """``tree`` exactly (each number minus a zero: ``-0.0 - 0.0`` is ``-0.0``; each bool or-ed with False),
+    but with every leaf derived from ``key``.
+
+    Why: a sweep vmaps the rollout over runs. A leaf of the scan's initial carry that does not depend on
+    the run (the OU state's zeros, the episode step counter, the parts of ``mjx.Data`` that ``reset``
+    leaves alone) is unbatched; it becomes batched after one step, and JAX's scan batching rule then
+    batches the whole body again under the new guess (its fixpoint over the carry). With MJX's step as
+    the body, that second pass is about a sixth of a collection's tracing (8.2M to 6.8M Python calls for
+    the smoke preset's). A leaf derived from the run's key is batched from the start: one pass.
+    """
+    zero = jax.random.uniform(key) * 0.0
+    return jax.tree_util.tree_map(
+        lambda x: jnp.logical_or(x, zero != 0) if x.dtype == jnp.bool_ else x - zero.astype(x.dtype), tree
+    )
+
+
 def collect(
     env,
     policy_fn: PolicyFn,
@@ -118,7 +135,8 @@ def collect_groups(
         starts.append(jax.vmap(env.reset)(jax.random.split(key_reset, n)))
         step_keys.append(jax.random.split(key_scan, horizon))
     state = jax.tree_util.tree_map(lambda *x: jnp.concatenate(x), *starts)
-    noise = ou_init(bounds[-1][1], env.action_size)
+    # the carry's leaves tied to the key, so that a sweep's vmap batches the scan's body once
+    state, noise = _batched_like(keys[0], (state, ou_init(bounds[-1][1], env.action_size)))
 
     def step(carry, ks):  # ks [G, 2]: each group's key of this step
         state, noise = carry
