@@ -6,7 +6,9 @@ tests start, so a stage compiled once (about a minute on a 2-core CPU) is reused
 
 from __future__ import annotations
 
+import fcntl
 import os
+import shutil
 import tempfile
 
 import jax
@@ -41,3 +43,34 @@ def compiled_env(name: str) -> CompiledEnv:
 @pytest.fixture(scope="session", params=["swimmer", "halfcheetah", "noisy-halfcheetah"])
 def env_case(request) -> CompiledEnv:
     return compiled_env(request.param)
+
+
+@pytest.fixture(scope="session")
+def smoke_run(tmp_path_factory):
+    """``algo -> run folder`` of a 2-stage smoke run of seed 0 on swimmer, through the command line.
+
+    Each is trained once per test session, not once per xdist worker: the first worker to ask trains it
+    under a file lock in the session's shared temporary folder (the parent of the workers' own), and
+    the others wait for it and read it. Tests only read these folders.
+    """
+    from helpers import SMOKE, olbo
+
+    root = tmp_path_factory.getbasetemp()
+    if os.environ.get("PYTEST_XDIST_WORKER"):
+        root = root.parent
+    root = root / "smoke-runs"
+    root.mkdir(exist_ok=True)
+
+    def get(algo: str):
+        folder = root / algo
+        with open(root / f"{algo}.lock", "w") as lock:
+            fcntl.flock(lock, fcntl.LOCK_EX)
+            if not (folder / "done").exists():
+                shutil.rmtree(folder, ignore_errors=True)  # a worker that failed half-way
+                folder.mkdir()
+                proc = olbo("train", *SMOKE, "--algo", algo, "--seeds", "0", "--out", str(folder / "run"))
+                assert proc.returncode == 0, proc.stderr
+                (folder / "done").touch()
+        return folder / "run"
+
+    return get

@@ -25,3 +25,19 @@ def metrics(run_dir: Path) -> list[dict]:
 
 def without_times(rows: list[dict]) -> list[dict]:
     return [{k: v for k, v in r.items() if not k.startswith("time_")} for r in rows]
+
+
+_SWEEPS: dict = {}
+
+
+def shared_sweep(config):
+    """The :class:`olbo_jax.sweep.Sweep` of ``config``, built once per test process.
+
+    A Sweep's programs are pure functions of their arguments, so tests of one config can share them and
+    pay its tracing (most of a smoke stage's first call on a CPU) once. Only equal configs share.
+    """
+    from olbo_jax.sweep import Sweep
+
+    if config not in _SWEEPS:
+        _SWEEPS[config] = Sweep(config)
+    return _SWEEPS[config]

@@ -19,7 +19,7 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
-def test_two_processes_each_write_their_own_seeds(tmp_path):
+def test_two_processes_each_write_their_own_seeds(tmp_path, smoke_run):
     out = tmp_path / "multi"
     port = _free_port()
     common = ["train", *SMOKE, "--algo", "l1-mb-trpo", "--seeds", "0", "1", "--out", str(out),
@@ -37,16 +37,17 @@ def test_two_processes_each_write_their_own_seeds(tmp_path):
         assert meta["process"] == {"index": i, "count": 2}
         assert [r["seed"] for r in meta["runs"]] == [i]
         assert {r["seed"] for r in metrics(out / f"process-{i}")} == {i}
-    single = tmp_path / "single"
-    assert olbo("train", *SMOKE, "--algo", "l1-mb-trpo", "--seeds", "1", "--out", str(single)).returncode == 0
-    mine = without_times(metrics(out / "process-1"))
-    alone = without_times(metrics(single))
-    assert [r["run"] for r in mine] == [1, 1] and [r["run"] for r in alone] == [0, 0]  # index in the sweep
-    # one run on one device in both: the same program, so the same numbers (to rounding, at most)
-    for a, b in zip(mine, alone):
+    assert [r["run"] for r in metrics(out / "process-1")] == [1, 1]  # its index in the whole sweep
+    # process 0 trains seed 0 alone on its one device, as `--seeds 0` does in one process: the same
+    # program, so the same numbers (to rounding, at most)
+    mine = without_times(metrics(out / "process-0"))
+    alone = without_times(metrics(smoke_run("l1-mb-trpo")))
+    assert [r["run"] for r in mine] == [r["run"] for r in alone] == [0, 0]
+    for a, b in zip(mine, alone, strict=True):
         for key, value in b.items():
-            if key != "run" and isinstance(value, float):
+            if isinstance(value, float):
                 assert a[key] == pytest.approx(value, rel=1e-4, abs=1e-6), key
+    assert mine[0]["train_return"] != without_times(metrics(out / "process-1"))[0]["train_return"]
 
 
 def test_distributed_options_are_validated(tmp_path):

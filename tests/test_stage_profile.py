@@ -14,6 +14,7 @@ if str(ROOT) not in sys.path:  # `benchmarks` is a top-level folder, not part of
     sys.path.insert(0, str(ROOT))
 
 from benchmarks import stage_profile  # noqa: E402
+from helpers import shared_sweep  # noqa: E402
 
 
 def test_summary_of_a_trace_counts_the_ops_that_ran(tmp_path):
@@ -32,9 +33,8 @@ def test_summary_of_a_trace_counts_the_ops_that_ran(tmp_path):
 
 def test_each_phase_of_a_stage_gets_its_row():
     from olbo_jax import config as cfg
-    from olbo_jax.sweep import Sweep
 
-    sweep = Sweep(cfg.make_config("swimmer", "l1-mb-trpo", "smoke", seeds=(0,)))
+    sweep = shared_sweep(cfg.make_config("swimmer", "l1-mb-trpo", "smoke", seeds=(0,)))
     state, _, _ = sweep.run_stage(sweep.init())
     state, rows = stage_profile.profile_sweep(sweep, state)
     assert [r["phase"] for r in rows] == list(sweep.stage.phase_names)
@@ -46,9 +46,8 @@ def test_each_phase_of_a_stage_gets_its_row():
 
 def test_only_the_named_phases_are_profiled():
     from olbo_jax import config as cfg
-    from olbo_jax.sweep import Sweep
 
-    sweep = Sweep(cfg.make_config("swimmer", "l1-mb-trpo", "smoke", seeds=(0,)))
+    sweep = shared_sweep(cfg.make_config("swimmer", "l1-mb-trpo", "smoke", seeds=(0,)))
     state, _, _ = sweep.run_stage(sweep.init())
     _, rows = stage_profile.profile_sweep(sweep, state, phases=("model", "policy"))
     assert [r["phase"] for r in rows] == ["model", "policy"]

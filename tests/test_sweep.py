@@ -10,13 +10,13 @@ import pytest
 from olbo_jax import config as cfg
 from olbo_jax.sweep import Sweep, devices_for
 
-from helpers import SMOKE, metrics, olbo, without_times
+from helpers import SMOKE, metrics, olbo, shared_sweep, without_times
 
 
 def _train(algo="l1-mb-trpo", **overrides):
     """Metrics ``[stage] -> {name: [R]}`` of an in-process smoke sweep on swimmer (L1-MB-TRPO)."""
     config = cfg.make_config("swimmer", algo, "smoke", **overrides)
-    sweep = Sweep(config)
+    sweep = shared_sweep(config)
     state, out = sweep.init(), []
     for _ in range(config.stages):
         state, m, _ = sweep.run_stage(state)
@@ -62,8 +62,7 @@ def test_a_hyperparameter_list_gives_each_value_its_own_run():
 
 
 def test_a_stage_compiles_once():
-    config = cfg.make_config("swimmer", "l1-mb-trpo", "smoke", stages=1)
-    sweep = Sweep(config)
+    sweep = shared_sweep(cfg.make_config("swimmer", "l1-mb-trpo", "smoke"))
     state = sweep.init()
     for _ in range(2):
         state, _, _ = sweep.run_stage(state)
@@ -79,28 +78,28 @@ def test_devices_used_divide_the_sweep():
     assert len(devices_for(5, devs)) == 1
 
 
-def test_four_host_devices_give_the_curves_of_one(tmp_path):
+def test_four_host_devices_give_the_curves_of_one(tmp_path, smoke_run):
     """Seeds 0-3 sharded one per device over 4 CPU devices = each seed alone on one device."""
     out = tmp_path / "sharded"
     proc = olbo(
-        "train", *SMOKE, "--algo", "l1-mb-trpo", "--seeds", "0", "1", "2", "3", "--out", str(out),
+        "train", *SMOKE, "--algo", "l1-mb-trpo", "--seeds", "3", "2", "1", "0", "--out", str(out),
         env={"XLA_FLAGS": "--xla_force_host_platform_device_count=4"},
     )
     assert proc.returncode == 0, proc.stderr
     assert "4 run(s) on 4 cpu device(s)" in proc.stderr
     assert len(json.loads((out / "config.json").read_text())["devices"]) == 4
     sharded = without_times(metrics(out))
-    single = tmp_path / "single"
-    assert olbo("train", *SMOKE, "--algo", "l1-mb-trpo", "--seeds", "2", "--out", str(single)).returncode == 0
-    alone = without_times(metrics(single))
+    alone = without_times(metrics(smoke_run("l1-mb-trpo")))  # seed 0 alone, on one device
     # each device runs a batch of one run; the partitioned program rounds a little differently from the
-    # unsharded one, so (as above) the first stage's data and model agree to float rounding
-    mine = [r for r in sharded if r["seed"] == 2]
+    # unsharded one, so (as above) the first stage's data and model agree to float rounding. Seed 0 is
+    # the sweep's last run, on the last device
+    mine = [r for r in sharded if r["seed"] == 0]
+    assert {r["run"] for r in mine} == {3}
     assert [r["stage"] for r in mine] == [a["stage"] for a in alone]
     assert [r["env_steps"] for r in mine] == [a["env_steps"] for a in alone]
     for key in _ROUNDING:
         assert mine[0][key] == pytest.approx(alone[0][key], rel=1e-4), key
-    others = [r for r in sharded if r["seed"] != 2 and r["stage"] == 0]
+    others = [r for r in sharded if r["seed"] != 0 and r["stage"] == 0]
     assert all(abs(o["train_return"] - alone[0]["train_return"]) > 1e-3 for o in others)
 
 
@@ -134,7 +133,7 @@ def test_eval_with_collect_evaluates_the_stage_start_policy_in_the_collection_sc
 
     from olbo_jax import rollout, stage
 
-    off = Sweep(cfg.make_config("swimmer", "l1-mb-trpo", "smoke"))
+    off = shared_sweep(cfg.make_config("swimmer", "l1-mb-trpo", "smoke"))
     on = Sweep(cfg.make_config("swimmer", "l1-mb-trpo", "smoke", eval_with_collect=True))
     start = on.init()
     plain, _ = off.run_phase("collect", off.init(), 0)

@@ -14,23 +14,6 @@ from olbo_jax.config import ALGOS, SWEEPABLE
 from helpers import SMOKE, metrics, olbo, without_times
 
 BASELINES = [a for a in ALGOS if a not in ("olbo", "mb-trpo")]
-_RUNS: dict[str, Path] = {}
-
-
-@pytest.fixture(scope="session")
-def smoke_run(tmp_path_factory):
-    """``algo -> run folder`` of a 2-stage smoke run of seed 0 (each trained once per session)."""
-
-    def get(algo: str) -> Path:
-        if algo not in _RUNS:
-            out = tmp_path_factory.mktemp(algo) / "run"
-            proc = olbo("train", *SMOKE, "--algo", algo, "--seeds", "0", "--out", str(out))
-            assert proc.returncode == 0, proc.stderr
-            _RUNS[algo] = out
-        return _RUNS[algo]
-
-    return get
-
 
 REQUIRED = {
     "seed": int, "stage": int, "run": int, "env_steps": int, "eval_return": float, "train_return": float,
@@ -120,12 +103,29 @@ def test_a_folder_holding_a_run_is_refused_without_resume(smoke_run):
         (("--eval-with-collect", "maybe"), "expected true or false, got 'maybe'"),
     ],
 )
-def test_bad_input_is_one_line_and_exit_2(tmp_path, args, message):
+def test_bad_input_is_one_line_and_exit_2(tmp_path, capsys, args, message):
+    """``cli.main`` in this process (a traceback would fail the test as an exception); the process
+    boundary (the exit status a shell sees) is checked once, below."""
+    from olbo_jax import cli
+
     out = tmp_path / "run"
     base = ["train", "--env", "swimmer", "--preset", "smoke", "--out", str(out)]
-    proc = olbo(*base, *args)
+    try:
+        code = cli.main([*base, *args])
+    except SystemExit as exit_:  # what argparse would raise; cli.main must not
+        code = exit_.code
+    err = capsys.readouterr().err
+    assert code == 2, err
+    assert message in err
+    assert len(err.strip().splitlines()) == 1
+    assert not out.exists()
+
+
+def test_bad_input_exits_2_from_the_shell(tmp_path):
+    out = tmp_path / "run"
+    proc = olbo("train", "--env", "ant", "--preset", "smoke", "--out", str(out))
     assert proc.returncode == 2, proc.stderr
-    assert message in proc.stderr
+    assert "unknown env 'ant'" in proc.stderr
     assert len(proc.stderr.strip().splitlines()) == 1 and "Traceback" not in proc.stderr
     assert not out.exists()
 
