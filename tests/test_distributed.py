@@ -37,7 +37,8 @@ def test_two_processes_each_write_their_own_seeds(tmp_path, smoke_run):
         assert meta["process"] == {"index": i, "count": 2}
         assert [r["seed"] for r in meta["runs"]] == [i]
         assert {r["seed"] for r in metrics(out / f"process-{i}")} == {i}
-    assert [r["run"] for r in metrics(out / "process-1")] == [1, 1]  # its index in the whole sweep
+    other = metrics(out / "process-1")
+    assert [r["run"] for r in other] == [1, 1]  # its index in the whole sweep
     # process 0 trains seed 0 alone on its one device, as `--seeds 0` does in one process: the same
     # program, so the same numbers (to rounding, at most)
     mine = without_times(metrics(out / "process-0"))
@@ -47,7 +48,7 @@ def test_two_processes_each_write_their_own_seeds(tmp_path, smoke_run):
         for key, value in b.items():
             if isinstance(value, float):
                 assert a[key] == pytest.approx(value, rel=1e-4, abs=1e-6), key
-    assert mine[0]["train_return"] != without_times(metrics(out / "process-1"))[0]["train_return"]
+    assert mine[0]["train_return"] != other[0]["train_return"]
 
 
 def test_distributed_options_are_validated(tmp_path):

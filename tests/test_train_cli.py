@@ -110,10 +110,7 @@ def test_bad_input_is_one_line_and_exit_2(tmp_path, capsys, args, message):
 
     out = tmp_path / "run"
     base = ["train", "--env", "swimmer", "--preset", "smoke", "--out", str(out)]
-    try:
-        code = cli.main([*base, *args])
-    except SystemExit as exit_:  # what argparse would raise; cli.main must not
-        code = exit_.code
+    code = cli.main([*base, *args])  # returns 2: a SystemExit (argparse's own error path) fails the test
     err = capsys.readouterr().err
     assert code == 2, err
     assert message in err
