@@ -20,6 +20,19 @@ jax.config.update("jax_compilation_cache_dir", _CACHE_DIR)
 
 from olbo_jax import envs
 
+# The files that take longest go first (seconds of a cold 2-worker run on the 2-core CPU, 2026-12-18: 392,
+# 304, 286, 184, 79, 67; the other eleven 3-59 each). With --no-loadscope-reorder (pyproject) xdist's
+# --dist loadfile hands whole files to the workers in this order, so the small files fill in at the end and
+# the two workers finish together (longest first). Its default order, most tests first, put the
+# one-test files test_distributed and test_brax_sac last, and one worker ran them while the other idled.
+_LONGEST_FIRST = ("test_train_cli.py", "test_olbo.py", "test_reliability.py", "test_sweep.py",
+                  "test_distributed.py", "test_brax_sac.py")
+
+
+def pytest_collection_modifyitems(config, items):
+    rank = {name: i for i, name in enumerate(_LONGEST_FIRST)}
+    items.sort(key=lambda item: rank.get(item.path.name, len(rank)))  # stable: order within a file kept
+
 
 class CompiledEnv:
     """An env with jitted single-env ``reset`` and ``step`` (MJX compiles cost ~10 s each on a CPU)."""

@@ -426,12 +426,13 @@ def _finite_rows(rows):
                 assert math.isfinite(v), (r["stage"], key)
 
 
-def test_olbo_warm_starts_as_l1_mb_trpo_then_trains_policy_and_model_jointly(tmp_path):
-    out, base = tmp_path / "olbo", tmp_path / "l1"
+def test_olbo_warm_starts_as_l1_mb_trpo_then_trains_policy_and_model_jointly(tmp_path, smoke_run):
+    out = tmp_path / "olbo"
     proc = olbo("train", "--env", "swimmer", "--algo", "olbo", *_FAST, "--out", str(out))
     assert proc.returncode == 0, proc.stderr
-    assert olbo("train", "--env", "swimmer", "--algo", "l1-mb-trpo", *_FAST, "--out", str(base)).returncode == 0
-    rows, l1 = metrics(out), metrics(base)
+    # L1-MB-TRPO with the same options (the session's shared run: `train --env swimmer --preset smoke
+    # --no-progress --algo l1-mb-trpo --seeds 0`)
+    rows, l1 = metrics(out), metrics(smoke_run("l1-mb-trpo"))
     assert [r["stage"] for r in rows] == [0, 1]  # smoke: warm start 1 stage, then the joint phase
     _finite_rows(rows)
     warm, joint = rows

@@ -68,36 +68,28 @@ def test_sigkill_at_any_moment_then_resume_reproduces_the_run(reference, tmp_pat
     assert without_times(metrics(out)) == without_times(metrics(reference))
 
 
-def test_a_partial_save_and_a_torn_metrics_line_are_ignored(reference, tmp_path):
-    """What a kill during a save leaves: orbax's unfinished temporary folder, and half a metrics line."""
+def test_a_partial_save_a_torn_metrics_line_and_a_damaged_checkpoint_are_passed_over(reference, tmp_path):
+    """What a kill during the save after stage N leaves (orbax's unfinished temporary folder and half a
+    metrics line), on top of a damaged checkpoint N-1 (truncated files): the resume passes over all three,
+    goes back to checkpoint N-2 and reproduces the run. One resume for the three, a process less."""
     out = tmp_path / "run"
     shutil.copytree(reference, out)
-    # pretend the run had stopped during the save after stage N
     shutil.rmtree(out / "checkpoints" / str(N))
     partial = out / "checkpoints" / f"{N}.orbax-checkpoint-tmp-1234"
     shutil.copytree(out / "checkpoints" / str(N - 1), partial)
     for f in partial.rglob("*"):
         if f.is_file():
             f.write_bytes(f.read_bytes()[: len(f.read_bytes()) // 2])
+    for f in (out / "checkpoints" / str(N - 1)).rglob("*"):
+        if f.is_file() and f.stat().st_size > 100:
+            f.write_bytes(f.read_bytes()[:50])
     lines = (out / "metrics.jsonl").read_bytes().splitlines(keepends=True)
     (out / "metrics.jsonl").write_bytes(b"".join(lines[: N - 1]) + lines[N - 1][:40])  # the last line torn
     proc = olbo("train", *ARGS, *STAGES, "--out", str(out), "--resume")
     assert proc.returncode == 0, proc.stderr
-    assert f"resuming after stage {N - 1}" in proc.stderr
-    assert without_times(metrics(out)) == without_times(metrics(reference))
-
-
-def test_a_damaged_latest_checkpoint_falls_back_to_an_intact_one(reference, tmp_path):
-    out = tmp_path / "run"
-    shutil.copytree(reference, out)
-    latest = out / "checkpoints" / str(N)
-    for f in latest.rglob("*"):
-        if f.is_file() and f.stat().st_size > 100:
-            f.write_bytes(f.read_bytes()[:50])  # truncated
-    proc = olbo("train", *ARGS, *STAGES, "--out", str(out), "--resume")
-    assert proc.returncode == 0, proc.stderr
-    assert f"checkpoint {N}" in proc.stderr and "damaged" in proc.stderr
-    assert f"resuming after stage {N - 1}" in proc.stderr
+    assert f"checkpoint {N - 1}" in proc.stderr and "damaged" in proc.stderr
+    assert f"checkpoint {N} in" not in proc.stderr  # the temporary folder is no checkpoint, not even a damaged one
+    assert f"resuming after stage {N - 2}" in proc.stderr
     assert without_times(metrics(out)) == without_times(metrics(reference))
 
 
