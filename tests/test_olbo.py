@@ -24,7 +24,7 @@ from olbo_jax import stage as stage_lib
 from olbo_jax import trpo as trpo_lib
 from olbo_jax.rollout import Transition
 
-from helpers import metrics, olbo
+from helpers import SMOKE, metrics, olbo
 
 OBS, ACT, E = 2, 2, 2
 
@@ -428,10 +428,9 @@ def _finite_rows(rows):
 
 def test_olbo_warm_starts_as_l1_mb_trpo_then_trains_policy_and_model_jointly(tmp_path, smoke_run):
     out = tmp_path / "olbo"
-    proc = olbo("train", "--env", "swimmer", "--algo", "olbo", *_FAST, "--out", str(out))
+    # the command line of the session's shared L1-MB-TRPO smoke run, with OLBO for the algorithm
+    proc = olbo("train", *SMOKE, "--algo", "olbo", "--seeds", "0", "--out", str(out))
     assert proc.returncode == 0, proc.stderr
-    # L1-MB-TRPO with the same options (the session's shared run: `train --env swimmer --preset smoke
-    # --no-progress --algo l1-mb-trpo --seeds 0`)
     rows, l1 = metrics(out), metrics(smoke_run("l1-mb-trpo"))
     assert [r["stage"] for r in rows] == [0, 1]  # smoke: warm start 1 stage, then the joint phase
     _finite_rows(rows)
