@@ -66,7 +66,7 @@ def smoke_run(tmp_path_factory):
     under a file lock in the session's shared temporary folder (the parent of the workers' own), and
     the others wait for it and read it. Tests only read these folders.
     """
-    from helpers import SMOKE, olbo
+    from helpers import olbo, smoke_args
 
     root = tmp_path_factory.getbasetemp()
     if os.environ.get("PYTEST_XDIST_WORKER"):
@@ -81,7 +81,7 @@ def smoke_run(tmp_path_factory):
             if not (folder / "done").exists():
                 shutil.rmtree(folder, ignore_errors=True)  # a worker that failed half-way
                 folder.mkdir()
-                proc = olbo("train", *SMOKE, "--algo", algo, "--seeds", "0", "--out", str(folder / "run"))
+                proc = olbo("train", *smoke_args(algo), "--out", str(folder / "run"))
                 assert proc.returncode == 0, proc.stderr
                 (folder / "done").touch()
         return folder / "run"

@@ -11,6 +11,11 @@ from pathlib import Path
 SMOKE = ("--env", "swimmer", "--preset", "smoke", "--no-progress")
 
 
+def smoke_args(algo: str) -> tuple[str, ...]:
+    """The options of conftest's shared ``smoke_run(algo)``: SMOKE, ``algo``, seed 0 alone."""
+    return (*SMOKE, "--algo", algo, "--seeds", "0")
+
+
 def olbo(*args: str, env: dict | None = None, timeout: float = 600) -> subprocess.CompletedProcess:
     """``python -m olbo_jax ARGS`` in a subprocess (sharing the test session's compilation cache)."""
     full_env = {**os.environ, **(env or {})}

@@ -24,7 +24,7 @@ from olbo_jax import stage as stage_lib
 from olbo_jax import trpo as trpo_lib
 from olbo_jax.rollout import Transition
 
-from helpers import SMOKE, metrics, olbo
+from helpers import metrics, olbo, smoke_args
 
 OBS, ACT, E = 2, 2, 2
 
@@ -428,8 +428,8 @@ def _finite_rows(rows):
 
 def test_olbo_warm_starts_as_l1_mb_trpo_then_trains_policy_and_model_jointly(tmp_path, smoke_run):
     out = tmp_path / "olbo"
-    # the command line of the session's shared L1-MB-TRPO smoke run, with OLBO for the algorithm
-    proc = olbo("train", *SMOKE, "--algo", "olbo", "--seeds", "0", "--out", str(out))
+    # the options of the session's shared L1-MB-TRPO smoke run, with OLBO for the algorithm
+    proc = olbo("train", *smoke_args("olbo"), "--out", str(out))
     assert proc.returncode == 0, proc.stderr
     rows, l1 = metrics(out), metrics(smoke_run("l1-mb-trpo"))
     assert [r["stage"] for r in rows] == [0, 1]  # smoke: warm start 1 stage, then the joint phase
