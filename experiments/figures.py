@@ -335,6 +335,10 @@ CLAIMS = (
     ("L1-MB-TRPO beats MF-TRPO at equal samples", "l1-mb-trpo", "mf-trpo"),
     ("OLBO beats MF-TRPO at equal samples", "olbo", "mf-trpo"),
     ("D^G helps on the noisy env", "l1-mb-trpo dg_coef=0.001", "l1-mb-trpo dg_coef=0"),
+    # the dg-bounded ablation: the same claim with imagined states bounded at 10 stds, so D^G's critic is
+    # fitted on states near the data (experiments/RESULTS.md: unbounded, three of its eight critics diverged)
+    ("D^G helps, imagined states bounded", "l1-mb-trpo dg_coef=0.001, imagine_obs_bound=10",
+     "l1-mb-trpo dg_coef=0, imagine_obs_bound=10"),
     ("L1-MB-TRPO beats Brax SAC", "l1-mb-trpo", SAC_CURVE),
 )
 # a claim's two curves are read at the last step both reached; a curve's point nearest it, within this part
