@@ -339,6 +339,10 @@ CLAIMS = (
     # fitted on states near the data (experiments/RESULTS.md: unbounded, three of its eight critics diverged)
     ("D^G helps, imagined states bounded", "l1-mb-trpo dg_coef=0.001, imagine_obs_bound=10",
      "l1-mb-trpo dg_coef=0, imagine_obs_bound=10"),
+    # its second job: D^G's mean term alone (the max term is 98 % of the full D^G), against the same control
+    # of the first job's program (two programs: their seeds' runs are not paired)
+    ("D^G's mean term alone helps, imagined states bounded",
+     "l1-mb-trpo dg_coef=0.001, dg_max_weight=0, imagine_obs_bound=10", "l1-mb-trpo dg_coef=0, imagine_obs_bound=10"),
     ("L1-MB-TRPO beats Brax SAC", "l1-mb-trpo", SAC_CURVE),
 )
 # a claim's two curves are read at the last step both reached; a curve's point nearest it, within this part
