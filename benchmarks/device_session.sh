@@ -19,7 +19,8 @@
 # JAX's compilation cache (/tmp/jaxcache) comes back as $OUT/jaxcache.tgz after each command when it packs
 # to at most 24 MB; unpacked into .jaxcache/ (ignored by git) and carried in with .whl, it seeds the next
 # machine's, so a fresh machine's first stage may skip XLA's compile (81 s to 30 s on one warm H100,
-# benchmarks/RESULTS.md; across machines not measured yet).
+# benchmarks/RESULTS.md). An H100's entries did not hit on an H200 (experiments/RESULTS.md, sitting 22), so
+# .jaxcache/ keeps both cards'; whether one machine's entries hit on another of the same kind is not measured.
 set -u
 # --foreground: the signal goes to Python alone, which stops at a stage boundary; sent to the whole
 # process group it also kills XLA's ptxas mid-compile, and the run dies with a JaxRuntimeError
