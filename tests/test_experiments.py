@@ -96,13 +96,25 @@ def test_every_job_of_every_figure_is_a_valid_paper_config(tmp_path, monkeypatch
         assert {n for n in names if n.startswith(prefixes)} == {name for name, *_ in figures.FIGURES[figure]}
 
 
-def _fake_run(root, name, env, algo, returns=(0.0, 1.0), **overrides):
-    """A run folder of 2 smoke stages, 2 seeds, every run scoring ``returns[k]`` at stage k."""
+def test_every_claim_names_curves_that_some_figure_job_draws(tmp_path):
+    """A claim's two curve names are those ``report`` gives some job's runs (or Brax SAC's), so a typo in
+    :data:`figures.CLAIMS` fails here instead of leaving that claim silently untested."""
+    root = tmp_path / "runs"
+    for jobs in figures.FIGURES.values():
+        for name, env, algo, _, _, overrides in jobs:
+            _fake_run(root, name, env, algo, preset="paper", **overrides)
+    drawn = {s["curve"] for d in sorted(root.iterdir()) for s in figures.job_summaries(d)} | {figures.SAC_CURVE}
+    named = {curve for _, first, second in figures.CLAIMS for curve in (first, second)}
+    assert named <= drawn, named - drawn
+
+
+def _fake_run(root, name, env, algo, returns=(0.0, 1.0), preset="smoke", **overrides):
+    """A run folder of 2 stages of ``preset``, 2 seeds, every run scoring ``returns[k]`` at stage k."""
     import json
 
     from olbo_jax import config as cfg
 
-    config = cfg.make_config(env, algo, "smoke", seeds=(0, 1), **overrides)
+    config = cfg.make_config(env, algo, preset, seeds=(0, 1), **overrides)
     d = root / name
     d.mkdir(parents=True)
     (d / "config.json").write_text(json.dumps({"config": config.to_json(), "sweepable": list(cfg.SWEEPABLE)}))
