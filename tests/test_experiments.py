@@ -108,17 +108,19 @@ def test_every_claim_names_curves_that_some_figure_job_draws(tmp_path):
     assert named <= drawn, named - drawn
 
 
-def _fake_run(root, name, env, algo, returns=(0.0, 1.0), preset="smoke", **overrides):
-    """A run folder of 2 stages of ``preset``, 2 seeds, every run scoring ``returns[k]`` at stage k."""
+def _fake_run(root, name, env, algo, returns=(0.0, 1.0), preset="smoke", step=80, seeds=(0, 1), **overrides):
+    """A run folder of 2 stages of ``preset`` (``step`` env steps each), every run scoring ``returns[k]`` at
+    stage k, or ``returns(k, run)`` where it is a function of the stage and the run's metrics row."""
     import json
 
     from olbo_jax import config as cfg
 
-    config = cfg.make_config(env, algo, preset, seeds=(0, 1), **overrides)
+    score = returns if callable(returns) else lambda k, r: returns[k]
+    config = cfg.make_config(env, algo, preset, seeds=seeds, **overrides)
     d = root / name
     d.mkdir(parents=True)
     (d / "config.json").write_text(json.dumps({"config": config.to_json(), "sweepable": list(cfg.SWEEPABLE)}))
-    rows = [{**r, "stage": k, "env_steps": 80 * (k + 1), "eval_return": returns[k], "time_stage": 1.0}
+    rows = [{**r, "stage": k, "env_steps": step * (k + 1), "eval_return": score(k, r), "time_stage": 1.0}
             for k in range(2) for r in cfg.sweep_runs(config)]
     (d / "metrics.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))
 
@@ -231,8 +233,6 @@ def test_claims_are_welch_tests_at_the_last_common_step(tmp_path):
     """Made-up seeds against scipy's Welch test on the raw seeds: L1 against MSE (one program, 30k-step
     stages) at 60k, L1 against MF-TRPO (28k-step stages) where MF-TRPO ends, at 56k against L1's 60k; a
     one-seed curve is untested, and so is OLBO in its L1 warm-up; ``report`` writes the table."""
-    import json
-
     import numpy as np
     from scipy import stats
 
@@ -241,13 +241,7 @@ def test_claims_are_welch_tests_at_the_last_common_step(tmp_path):
     root = tmp_path / "runs"
 
     def job(name, algo, step, values, seeds=(0, 1, 2), env="halfcheetah", **overrides):
-        config = cfg.make_config(env, algo, "smoke", seeds=seeds, **overrides)
-        d = root / name
-        d.mkdir(parents=True)
-        (d / "config.json").write_text(json.dumps({"config": config.to_json(), "sweepable": list(cfg.SWEEPABLE)}))
-        rows = [{**r, "stage": k, "env_steps": step * (k + 1), "eval_return": values(k, r), "time_stage": 1.0}
-                for k in range(2) for r in cfg.sweep_runs(config)]
-        (d / "metrics.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))
+        _fake_run(root, name, env, algo, values, step=step, seeds=seeds, **overrides)
 
     l1, mse, mf = [50.0, 58.0, 71.0], [40.0, 41.0, 45.0], [10.0, 30.0, 20.0]  # the last stage's, by seed
     job("fig1-halfcheetah-mb-trpo", "mb-trpo", 30_000, lambda k, r: (l1 if r["model_loss"] == "l1" else mse)[r["seed"]] * k,
