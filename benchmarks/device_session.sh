@@ -16,11 +16,14 @@
 # config.json and metrics.jsonl into $OUT/runs.tgz (checkpoints are too big to come back).
 # SECONDS may be @N: what is left until N seconds after this script started ("sac 400 0,1 figure
 # horizon1000 1.0 @580" gives the figure whatever time the peer leaves of a 580 s call).
-# JAX's compilation cache (/tmp/jaxcache) comes back as $OUT/jaxcache.tgz after each command when it packs
-# to at most 24 MB; unpacked into .jaxcache/ (ignored by git) and carried in with .whl, it seeds the next
-# machine's, so a fresh machine's first stage may skip XLA's compile (81 s to 30 s on one warm H100,
+# JAX's compilation cache (/tmp/jaxcache) comes back as $OUT/jaxcache.tgz after each command: only the
+# entries this machine wrote, not those carried in, and only when they pack to at most 16 MiB (what one
+# file back from $OUT may be; sitting 23's whole cache, carried entries too, was over it and did not come
+# back). Unpacked into .jaxcache/ (ignored by git) and carried in with .whl, they seed the next machine's,
+# so a fresh machine's first stage may skip XLA's compile (81 s to 30 s on one warm H100,
 # benchmarks/RESULTS.md). An H100's entries did not hit on an H200 (experiments/RESULTS.md, sitting 22), so
-# .jaxcache/ keeps both cards'; whether one machine's entries hit on another of the same kind is not measured.
+# .jaxcache/ keeps both cards'. machine.txt counts the entries carried in and those after each command:
+# a program whose entry was carried and hit writes none, so the counts say whether the carried ones hit.
 set -u
 # --foreground: the signal goes to Python alone, which stops at a stage boundary; sent to the whole
 # process group it also kills XLA's ptxas mid-compile, and the run dies with a JaxRuntimeError
@@ -28,19 +31,24 @@ python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --upg
 export PYTHONPATH=/tmp/site:$PWD PYTHONUNBUFFERED=1 JAX_COMPILATION_CACHE_DIR=/tmp/jaxcache
 OUT=${OUT:-/tmp/out}; mkdir -p "$OUT" /tmp/olbo-runs /tmp/r200k /tmp/jaxcache
 [ -d .jaxcache ] && cp -rn .jaxcache/. /tmp/jaxcache/
+# what came in with the carry; on a warm machine, an earlier call's own entries are new again, so they come back too
+{ [ -d .jaxcache ] && ls .jaxcache; } > /tmp/jaxcache.carried; echo "jaxcache: $(wc -l < /tmp/jaxcache.carried) entries carried in, $(ls /tmp/jaxcache | wc -l) in the cache" >> "$OUT/machine.txt"
 # the runs' config and metrics packed into $OUT/runs.tgz every 20 s too, so that a call cut short by the
 # device's time limit (which kills this script before its last line) still brings back the stages it ran
 pack() { (cd /tmp/olbo-runs && tar czf "$OUT/.runs.tgz" $(find . -name config.json -o -name metrics.jsonl -o -name final_eval.jsonl -o -name sac.jsonl) 2>/dev/null) && mv "$OUT/.runs.tgz" "$OUT/runs.tgz"; }
 (while sleep 20; do pack; done) & packer=$!
 # between commands only, when no compile is writing an entry; the carry's 64 MiB holds .whl's 32 MB and this
-packcache() { (cd /tmp/jaxcache && tar czf "$OUT/.jaxcache.tgz" .) || return
-  if [ "$(stat -c %s "$OUT/.jaxcache.tgz")" -le $((24 << 20)) ]; then mv "$OUT/.jaxcache.tgz" "$OUT/jaxcache.tgz"
-  else rm -f "$OUT/.jaxcache.tgz"; echo "jaxcache: over 24 MB packed, not brought back" | tee -a "$OUT/machine.txt"; fi; }
+packcache() { (cd /tmp/jaxcache && ls | grep -vxF -f /tmp/jaxcache.carried > /tmp/jaxcache.new
+  echo "jaxcache: $(ls | wc -l) entries after $1, $(wc -l < /tmp/jaxcache.new) of them new" >> "$OUT/machine.txt"
+  [ -s /tmp/jaxcache.new ] && tar czf "$OUT/.jaxcache.tgz" -T /tmp/jaxcache.new) || return
+  if [ "$(stat -c %s "$OUT/.jaxcache.tgz")" -le $((16 << 20)) ]; then mv "$OUT/.jaxcache.tgz" "$OUT/jaxcache.tgz"
+  else rm -f "$OUT/.jaxcache.tgz"; echo "jaxcache: new entries over 16 MiB packed, not brought back" | tee -a "$OUT/machine.txt"; fi; }
 { date -u; python3 --version; nvidia-smi -L; python3 -c "import jax, mujoco; print('jax', jax.__version__, jax.devices(), 'mujoco', mujoco.__version__)"; } 2>&1 | tee -a "$OUT/machine.txt"
 while [ $# -gt 0 ]; do
   i=2; [ "$1" = figure ] && i=4                     # the position of the command's SECONDS
   if [ $# -ge $i ] && [ "${!i#@}" != "${!i}" ]; then lim=$(( ${!i#@} - SECONDS )); [ $lim -lt 30 ] && lim=30
     set -- "${@:1:i-1}" "$lim" "${@:i+1}"; fi
+  cmd=$1
   case "$1" in
     suite) timeout --foreground -k 20 -s INT "$2" python3 -m benchmarks.throughput --out /tmp/suite --resume --budget $(( $2 - 60 )) --sections ${3//,/ } ${SUITE_FLAGS:-} 2>&1 | tail -c 20000 > "$OUT/suite.log"
            cp /tmp/suite/throughput.jsonl "$OUT/"; shift 3 ;;
@@ -66,7 +74,7 @@ while [ $# -gt 0 ]; do
          wait $pids; for s in $seeds; do tail -3 "/tmp/r200k/sac-seed$s.log"; done; shift 3 ;;
     *) echo "device_session: unknown command $1" >&2; exit 2 ;;
   esac
-  packcache
+  packcache "$cmd"
 done
 kill $packer 2>/dev/null; pack
 [ -n "$(ls /tmp/r200k)" ] && tar czf "$OUT/run200k.tgz" -C /tmp/r200k .  # at most 8 files come back: one archive
