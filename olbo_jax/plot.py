@@ -112,9 +112,12 @@ def plot_runs(dirs: Sequence[Path], *, output: Path | None = None, metric: str =
     ax.set_xlabel("real env steps")
     ax.set_ylabel(metric.replace("_", " "))
     ax.grid(alpha=0.3)
-    ax.legend(fontsize=8)
+    if drawn > 3:  # a long legend inside the axes hides curves (dg-bounded's five did): put it below them
+        ax.legend(fontsize=8, loc="upper left", bbox_to_anchor=(0.0, -0.14))
+    else:
+        ax.legend(fontsize=8)
     fig.tight_layout()
     output.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(output, dpi=120)
+    fig.savefig(output, dpi=120, bbox_inches="tight")
     plt.close(fig)
     return output
