@@ -336,7 +336,8 @@ CLAIMS = (
     ("OLBO beats MF-TRPO at equal samples", "olbo", "mf-trpo"),
     ("D^G helps on the noisy env", "l1-mb-trpo dg_coef=0.001", "l1-mb-trpo dg_coef=0"),
     # the dg-bounded ablation: the same claim with imagined states bounded at 10 stds, so D^G's critic is
-    # fitted on states near the data (experiments/RESULTS.md: unbounded, three of its eight critics diverged)
+    # fitted on states near the data (experiments/RESULTS.md: in sitting 5's unbounded Figure 2 run three of
+    # its eight critics diverged, in sitting 23's one)
     ("D^G helps, imagined states bounded", "l1-mb-trpo dg_coef=0.001, imagine_obs_bound=10",
      "l1-mb-trpo dg_coef=0, imagine_obs_bound=10"),
     # its second job: D^G's mean term alone (the max term is 98 % of the full D^G), against the same control
