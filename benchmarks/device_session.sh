@@ -9,6 +9,10 @@
 #   bash benchmarks/device_session.sh run200k SECONDS OPT,OPT|-            # the 200k-step L1 run, timed
 #   bash benchmarks/device_session.sh sac SECONDS SEED                   # Brax SAC peer (benchmarks.brax_sac)
 #                                                                        # (SAC_FLAGS="--num-evals 11": its options)
+#   bash benchmarks/device_session.sh ifcard PATTERN COMMAND...          # COMMAND only if nvidia-smi -L matches
+#
+# ifcard lets one call pick its job by the card that came, since a call that may take either card cannot
+# know which beforehand ("ifcard H200 figure A 1.0 @430 ifcard H100 figure B 1.0 @430").
 #
 # The suite's rows collect in /tmp/suite/throughput.jsonl, so a later call on the still-warm machine
 # runs only the sections still missing. Several commands may follow each other in one call ("suite 400 1,5,6 figure figure1 0.3 150"). Figure runs
@@ -50,6 +54,9 @@ while [ $# -gt 0 ]; do
     set -- "${@:1:i-1}" "$lim" "${@:i+1}"; fi
   cmd=$1
   case "$1" in
+    ifcard) if nvidia-smi -L | grep -q "$2"; then echo "ifcard $2: matched, running $3" | tee -a "$OUT/machine.txt"; shift 2
+            else n=3; [ "$3" = figure ] && n=4; echo "ifcard $2: not this card, skipping $3" | tee -a "$OUT/machine.txt"; shift $((2 + n)); fi
+            continue ;;
     suite) timeout --foreground -k 20 -s INT "$2" python3 -m benchmarks.throughput --out /tmp/suite --resume --budget $(( $2 - 60 )) --sections ${3//,/ } ${SUITE_FLAGS:-} 2>&1 | tail -c 20000 > "$OUT/suite.log"
            cp /tmp/suite/throughput.jsonl "$OUT/"; shift 3 ;;
     figure) jobs=${2#*/}; [ "$jobs" = "$2" ] && jobs=
