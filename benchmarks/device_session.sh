@@ -47,15 +47,19 @@ packcache() { (cd /tmp/jaxcache && ls | grep -vxF -f /tmp/jaxcache.carried > /tm
   [ -s /tmp/jaxcache.new ] && tar czf "$OUT/.jaxcache.tgz" -T /tmp/jaxcache.new) || return
   if [ "$(stat -c %s "$OUT/.jaxcache.tgz")" -le $((16 << 20)) ]; then mv "$OUT/.jaxcache.tgz" "$OUT/jaxcache.tgz"
   else rm -f "$OUT/.jaxcache.tgz"; echo "jaxcache: new entries over 16 MiB packed, not brought back" | tee -a "$OUT/machine.txt"; fi; }
-{ date -u; python3 --version; nvidia-smi -L; python3 -c "import jax, mujoco; print('jax', jax.__version__, jax.devices(), 'mujoco', mujoco.__version__)"; } 2>&1 | tee -a "$OUT/machine.txt"
+card=$(nvidia-smi -L 2>&1)                          # the card that came, for machine.txt and ifcard
+{ date -u; python3 --version; echo "$card"; python3 -c "import jax, mujoco; print('jax', jax.__version__, jax.devices(), 'mujoco', mujoco.__version__)"; } 2>&1 | tee -a "$OUT/machine.txt"
 while [ $# -gt 0 ]; do
   i=2; [ "$1" = figure ] && i=4                     # the position of the command's SECONDS
   if [ $# -ge $i ] && [ "${!i#@}" != "${!i}" ]; then lim=$(( ${!i#@} - SECONDS )); [ $lim -lt 30 ] && lim=30
     set -- "${@:1:i-1}" "$lim" "${@:i+1}"; fi
   cmd=$1
   case "$1" in
-    ifcard) if nvidia-smi -L | grep -q "$2"; then echo "ifcard $2: matched, running $3" | tee -a "$OUT/machine.txt"; shift 2
-            else n=3; [ "$3" = figure ] && n=4; echo "ifcard $2: not this card, skipping $3" | tee -a "$OUT/machine.txt"; shift $((2 + n)); fi
+    ifcard) # a skipped command is shifted past by its arity: figure takes 3 arguments, the others 2
+            case "${3:-}" in figure) n=4 ;; suite|run200k|sac) n=3 ;;
+              *) echo "device_session: ifcard $2 must be followed by a command, not '${3:-}'" >&2; exit 2 ;; esac
+            if grep -q "$2" <<< "$card"; then echo "ifcard $2: matched, running $3" | tee -a "$OUT/machine.txt"; shift 2
+            else echo "ifcard $2: not this card, skipping $3" | tee -a "$OUT/machine.txt"; shift $((2 + n)); fi
             continue ;;
     suite) timeout --foreground -k 20 -s INT "$2" python3 -m benchmarks.throughput --out /tmp/suite --resume --budget $(( $2 - 60 )) --sections ${3//,/ } ${SUITE_FLAGS:-} 2>&1 | tail -c 20000 > "$OUT/suite.log"
            cp /tmp/suite/throughput.jsonl "$OUT/"; shift 3 ;;
