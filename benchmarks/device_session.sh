@@ -49,29 +49,30 @@ packcache() { (cd /tmp/jaxcache && ls | grep -vxF -f /tmp/jaxcache.carried > /tm
   else rm -f "$OUT/.jaxcache.tgz"; echo "jaxcache: new entries over 16 MiB packed, not brought back" | tee -a "$OUT/machine.txt"; fi; }
 card=$(nvidia-smi -L 2>&1)                          # the card that came, for machine.txt and ifcard
 { date -u; python3 --version; echo "$card"; python3 -c "import jax, mujoco; print('jax', jax.__version__, jax.devices(), 'mujoco', mujoco.__version__)"; } 2>&1 | tee -a "$OUT/machine.txt"
+# each command's number of arguments: the loop shifts past them after running it, ifcard after skipping it
+declare -A nargs=([suite]=2 [figure]=3 [run200k]=2 [sac]=2)
 while [ $# -gt 0 ]; do
   i=2; [ "$1" = figure ] && i=4                     # the position of the command's SECONDS
   if [ $# -ge $i ] && [ "${!i#@}" != "${!i}" ]; then lim=$(( ${!i#@} - SECONDS )); [ $lim -lt 30 ] && lim=30
     set -- "${@:1:i-1}" "$lim" "${@:i+1}"; fi
   cmd=$1
+  [ $# -gt "${nargs[$1]:-0}" ] || { echo "device_session: $1 takes ${nargs[$1]} arguments, got $(( $# - 1 ))" >&2; exit 2; }
   case "$1" in
-    ifcard) # a skipped command is shifted past by its arity: figure takes 3 arguments, the others 2
-            case "${3:-}" in figure) n=4 ;; suite|run200k|sac) n=3 ;;
-              *) echo "device_session: ifcard $2 must be followed by a command, not '${3:-}'" >&2; exit 2 ;; esac
+    ifcard) [ -n "${nargs[${3:-}]:-}" ] || { echo "device_session: ifcard $2 must be followed by a command, not '${3:-}'" >&2; exit 2; }
             if grep -q "$2" <<< "$card"; then echo "ifcard $2: matched, running $3" | tee -a "$OUT/machine.txt"; shift 2
-            else echo "ifcard $2: not this card, skipping $3" | tee -a "$OUT/machine.txt"; shift $((2 + n)); fi
+            else echo "ifcard $2: not this card, skipping $3" | tee -a "$OUT/machine.txt"; shift $((3 + nargs[$3])); fi
             continue ;;
     suite) timeout --foreground -k 20 -s INT "$2" python3 -m benchmarks.throughput --out /tmp/suite --resume --budget $(( $2 - 60 )) --sections ${3//,/ } ${SUITE_FLAGS:-} 2>&1 | tail -c 20000 > "$OUT/suite.log"
-           cp /tmp/suite/throughput.jsonl "$OUT/"; shift 3 ;;
+           cp /tmp/suite/throughput.jsonl "$OUT/" ;;
     figure) jobs=${2#*/}; [ "$jobs" = "$2" ] && jobs=
-            timeout --foreground -k 40 -s TERM "$4" python3 -m experiments.figures "${2%%/*}" --root /tmp/olbo-runs --fraction "$3" --budget $(( $4 - 70 )) ${jobs:+--jobs ${jobs//,/ }} 2>&1 | tail -c 20000 >> "$OUT/figures.log"; shift 4 ;;
+            timeout --foreground -k 40 -s TERM "$4" python3 -m experiments.figures "${2%%/*}" --root /tmp/olbo-runs --fraction "$3" --budget $(( $4 - 70 )) ${jobs:+--jobs ${jobs//,/ }} 2>&1 | tail -c 20000 >> "$OUT/figures.log" ;;
     run200k) # the whole 200k-step L1-MB-TRPO run a user types, timed from process start; $3: its extra
              # options, comma-separated (--eval-with-collect,--compile-cache,off), or none: -
              opt=${3//,/ }; [ "$opt" = - ] && opt=; name=200k-l1$(echo "$opt" | tr -c 'a-zA-Z0-9\n' -); rm -rf "/tmp/$name"; t0=$(date +%s.%N)
              timeout --foreground -k 20 -s TERM "$2" python3 -m olbo_jax train --env halfcheetah --algo l1-mb-trpo \
                --preset paper --stages 7 --out "/tmp/$name" $opt > "/tmp/r200k/$name.log" 2>&1
              echo "rc $? wall $(python3 -c "import time; print(round(time.time() - $t0, 1))") s" >> "/tmp/r200k/$name.log"
-             cp "/tmp/$name/metrics.jsonl" "/tmp/r200k/$name-metrics.jsonl" 2>/dev/null; tail -3 "/tmp/r200k/$name.log"; shift 3 ;;
+             cp "/tmp/$name/metrics.jsonl" "/tmp/r200k/$name-metrics.jsonl" 2>/dev/null; tail -3 "/tmp/r200k/$name.log" ;;
     sac) # the peer of experiments' horizon1000 job, same card and sitting; its sac.jsonl lands beside the runs.
          # $3: a seed, or seeds (0,1,2) trained at once, each its own process on the one GPU with a fifth of
          # its memory (brax's SAC is one seed a program; its small nets leave the card mostly idle). Their
@@ -82,9 +83,10 @@ while [ $# -gt 0 ]; do
              timeout --foreground -k 20 -s TERM "$2" python3 -m benchmarks.brax_sac --out "/tmp/olbo-runs/sac-seed$s" --seed "$s" \
                --concurrent "$n" ${SAC_FLAGS:-} > "/tmp/r200k/sac-seed$s.log" 2>&1; echo "rc $?" >> "/tmp/r200k/sac-seed$s.log" ) & pids="$pids $!"
          done
-         wait $pids; for s in $seeds; do tail -3 "/tmp/r200k/sac-seed$s.log"; done; shift 3 ;;
+         wait $pids; for s in $seeds; do tail -3 "/tmp/r200k/sac-seed$s.log"; done ;;
     *) echo "device_session: unknown command $1" >&2; exit 2 ;;
   esac
+  shift $((1 + nargs[$cmd]))
   packcache "$cmd"
 done
 kill $packer 2>/dev/null; pack
