@@ -3,6 +3,7 @@
     python -m benchmarks.brax_sac --out runs/brax_sac                 # 200k env steps, 20 evaluations
     python -m benchmarks.brax_sac --out runs/brax_sac --seed 1 --num-timesteps 400000
     python -m benchmarks.brax_sac --out /tmp/brax_sac_small --small   # CPU-sized smoke run (< 1 min)
+    python -m benchmarks.brax_sac --out runs/brax_sac --num-evals 11 --stop-after 46000  # to the 50k point only
 
 Writes ``OUT/sac.jsonl``, one JSON line per evaluation (``env_steps``; ``eval_return``, brax's mean
 undiscounted return of one episode on each of 128 eval envs, stochastic policy as brax's default;
@@ -158,8 +159,19 @@ def train(cfg: dict, seed: int, on_eval) -> None:
     )
 
 
-def run(out: Path, cfg: dict, seed: int, concurrent: int = 1) -> list[dict]:
-    """Trains, appending one row per evaluation to ``out/sac.jsonl`` as it comes; returns the rows."""
+class _Stop(Exception):
+    """Raised from brax's ``progress_fn`` to end its training loop after the evaluation ``--stop-after`` names."""
+
+
+def run(out: Path, cfg: dict, seed: int, concurrent: int = 1, stop_after: int | None = None) -> list[dict]:
+    """Trains, appending one row per evaluation to ``out/sac.jsonl`` as it comes; returns the rows.
+
+    ``stop_after``: end right after the first evaluation at or past that many env steps. Brax's SAC does not
+    resume from a checkpoint, so a run that must fit a time limit (a GPU call's 600 s) stops at the last
+    evaluation it is wanted for, instead of training on to the limit and dying mid-epoch. Brax offers no
+    stop hook; its ``progress_fn`` is called on the host between epochs, so an exception raised there ends
+    the loop with every row already written.
+    """
     out.mkdir(parents=True, exist_ok=True)
     path = out / "sac.jsonl"
     path.write_text("")
@@ -181,8 +193,13 @@ def run(out: Path, cfg: dict, seed: int, concurrent: int = 1) -> list[dict]:
         with path.open("a") as f:
             f.write(json.dumps(row) + "\n")
         print(f"  env_steps {row['env_steps']:>8d}  eval_return {row['eval_return']:9.2f}  {row['wall_s']:8.1f} s", flush=True)
+        if stop_after is not None and row["env_steps"] >= stop_after:
+            raise _Stop
 
-    train(cfg, seed, on_eval)
+    try:
+        train(cfg, seed, on_eval)
+    except _Stop:
+        print(f"  stopped after the evaluation at {rows[-1]['env_steps']} env steps (--stop-after {stop_after})", flush=True)
     return rows
 
 
@@ -203,12 +220,16 @@ def main(argv=None) -> list[dict]:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--concurrent", type=int, default=1, metavar="N",
                    help="how many processes share the device, this one included (recorded in each row, for reading wall_s)")
+    p.add_argument("--stop-after", type=int, default=None, metavar="STEPS",
+                   help="end right after the first evaluation at or past STEPS env steps (a run does not resume)")
     p.add_argument("--small", action="store_true", help="CPU-sized: 512 env steps, 8 envs, episodes of 50")
     args = p.parse_args(argv)
     if args.concurrent < 1:
         p.error(f"--concurrent must be at least 1, got {args.concurrent}")
     if args.num_evals is not None and args.num_evals < 2:
         p.error(f"--num-evals must be at least 2, got {args.num_evals}")
+    if args.stop_after is not None and args.stop_after < 0:
+        p.error(f"--stop-after must be at least 0, got {args.stop_after}")
     cfg = dict(SMALL if args.small else FULL)
     if args.num_timesteps is not None:
         cfg["num_timesteps"] = args.num_timesteps
@@ -217,7 +238,7 @@ def main(argv=None) -> list[dict]:
     card = jax.devices()[0].device_kind
     print(f"brax SAC on olbo_jax halfcheetah: {card} ({jax.default_backend()}), jax {jax.__version__}, seed {args.seed}")
     print(f"expected evaluations at env steps {eval_points(cfg)}", flush=True)
-    rows = run(args.out, cfg, args.seed, concurrent=args.concurrent)
+    rows = run(args.out, cfg, args.seed, concurrent=args.concurrent, stop_after=args.stop_after)
     print_table(rows)
     return rows
 

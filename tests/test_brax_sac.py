@@ -43,3 +43,28 @@ def test_num_evals_sets_the_evaluation_points(capsys):
     assert len(points) == 11
     for target in (50_000, 100_000, 200_000):
         assert min(abs(p - target) for p in points) <= 0.1 * target
+
+
+def test_stop_after_ends_at_the_first_evaluation_past_it(tmp_path, monkeypatch, capsys):
+    import pytest
+
+    from benchmarks import brax_sac
+
+    with pytest.raises(SystemExit) as e:
+        brax_sac.main(["--out", "unused", "--small", "--stop-after", "-1"])
+    assert e.value.code == 2 and "--stop-after must be at least 0" in capsys.readouterr().err
+    # a stand-in for brax's loop, which calls progress_fn on the host after each evaluation
+    points = brax_sac.eval_points(dict(brax_sac.FULL, num_evals=11))
+    seen = []
+
+    def fake_train(cfg, seed, on_eval):
+        for steps in points:
+            seen.append(steps)
+            on_eval(steps, {"eval/episode_reward": float(steps)})
+
+    monkeypatch.setattr(brax_sac, "train", fake_train)
+    rows = brax_sac.run(tmp_path, dict(brax_sac.FULL, num_evals=11), seed=0, stop_after=46_000)
+    assert [r["env_steps"] for r in rows] == [p for p in points if p <= points[2]] and points[2] >= 46_000 > points[1]
+    assert seen == points[:3]  # training ended with the row it was wanted for, written before the stop
+    assert [json.loads(line) for line in (tmp_path / "sac.jsonl").read_text().splitlines()] == rows
+    assert [r["env_steps"] for r in brax_sac.run(tmp_path, dict(brax_sac.FULL, num_evals=11), seed=0)] == points
