@@ -4,8 +4,9 @@
     python -m experiments.figures figure1 --root experiments/runs --budget 540   # continues
     python -m experiments.figures report --root experiments/runs                 # plots, CSV, table
 
-Each job is one ``olbo train`` sweep (the seeds of one method, or of the three MB-TRPO baselines, or of
-Figure 2's two curves, vmapped in one program) in its own folder under ``--root``. A call works through the jobs in order, resuming each from its checkpoint, and stops at
+Each job is one ``olbo train`` sweep (the seeds of one method, or part of them where a method's seeds are
+split over jobs, or of the three MB-TRPO baselines, or of Figure 2's two curves, vmapped in one program) in
+its own folder under ``--root``. A call works through the jobs in order, resuming each from its checkpoint, and stops at
 a stage boundary once ``--budget`` seconds have passed, so a figure is built over runs of at most 10
 minutes on the GPU machine. ``report`` writes ``experiments/results/*.png``, the curves as CSV,
 ``experiments/RESULTS.md``'s table rows and ``claims.md``: each of the paper's claims (:data:`CLAIMS`) as a
@@ -25,7 +26,8 @@ from pathlib import Path
 import numpy as np
 
 MB_LOSSES = ("l1", "l2", "mse")
-# (job name, env, algo, seeds, stages, overrides). Stages reach the paper's x-axis: HalfCheetah 150
+# (job name, env, algo, seeds, stages, overrides); seeds: a count (seeds 0 ... n-1) or the seeds themselves,
+# a tuple, for a job split over programs (olbo-720k). Stages reach the paper's x-axis: HalfCheetah 150
 # episodes x 200 steps = 3e4 per stage, to ~7e5 (24 stages); Swimmer 60 x 200 = 1.2e4, to ~1.6e5 (14).
 # The three MB-TRPO baselines are one mb-trpo job (their 15 runs in one program, sharing the latency-bound
 # physics), Figure 2's two curves one dg_coef sweep (0 is L1-MB-TRPO itself).
@@ -66,15 +68,27 @@ FIGURES = {
         ("abl-noisy-l1-dg-bounded-mean-term", "noisy-halfcheetah", "l1-mb-trpo", 4, 47,
          {"dg_coef": (1e-3,), "dg_max_weight": (0.0,), "imagine_obs_bound": (10.0,)}),
     ],
+    # OLBO on HalfCheetah over the paper's whole 24 stages (7.2e5 steps; figure1's OLBO job ran 6), with the
+    # paper's shared CG and with one CG per block. Figure 1's 5 seeds in one program take about 1,800 s of
+    # GPU (21 joint stages of 81 s on an H100), more than a session's device time, and a job resumes only
+    # on the machine that holds its checkpoint (43 MB a seed; a call brings back 64 MB), so each method's
+    # seeds are split over two programs, 3 and 2 seeds, each one session's job (about 1,400 and 1,150 s,
+    # estimated from the 4- and 5-run joint stages). report pools a method's parts into one 5-seed curve:
+    # distinct seeds of one config, each an independent draw whichever program or machine ran it
+    "olbo-720k": [(f"olbo-720k-halfcheetah{variant}-seeds-{seeds[0]}-{seeds[-1]}", "halfcheetah", "olbo", seeds, 24, overrides)
+                  for variant, overrides in (("", {}), ("-block-cg", {"olbo_block_cg": True}))
+                  for seeds in ((0, 1, 2), (3, 4))],
 }
 # a figure's run folders are those under --root named with one of its prefixes (jobs of earlier layouts too)
 PREFIX = {"figure1": ("fig1-",), "figure2": ("fig2-",), "horizon1000": ("h1000-",),
           "olbo-block-cg": ("abl-halfcheetah-olbo-block-cg", "abl-swimmer-olbo-block-cg"),
-          "obs-bound": ("abl-halfcheetah-l1-obs-bound",), "dg-bounded": ("abl-noisy-l1-dg-bounded",)}
+          "obs-bound": ("abl-halfcheetah-l1-obs-bound",), "dg-bounded": ("abl-noisy-l1-dg-bounded",),
+          "olbo-720k": ("olbo-720k-",)}
 # runs of other figures drawn in a figure's plots as its reference (the ablations against the paper's
-# figures; a curve's label names its non-default settings, so the two never merge)
+# figures; a curve's label names its non-default settings, so the two never merge). Not figure1's OLBO in
+# olbo-720k's: its seeds are the same curve's, run again (plot.curves refuses a seed in two folders)
 REFERENCE = {"olbo-block-cg": ("fig1-halfcheetah-mb-trpo", "fig1-halfcheetah-olbo", "fig1-swimmer-mb-trpo", "fig1-swimmer-olbo"),
-             "dg-bounded": ("fig2-noisy-l1-dg",)}
+             "dg-bounded": ("fig2-noisy-l1-dg",), "olbo-720k": ("fig1-halfcheetah-mb-trpo", "fig1-halfcheetah-mf-trpo")}
 
 
 def figure_dirs(root: Path, figure: str) -> list[Path]:
@@ -98,7 +112,8 @@ def run(figure: str, root: Path, budget: float, fraction: float = 1.0, jobs: tup
             continue
         out = root / name
         stages = min(stages, max(1, math.ceil(fraction * stages)))
-        config = cfg.make_config(env, algo, "paper", seeds=tuple(range(seeds)), stages=stages, **overrides)
+        seeds = tuple(range(seeds)) if isinstance(seeds, int) else tuple(seeds)
+        config = cfg.make_config(env, algo, "paper", seeds=seeds, stages=stages, **overrides)
         done = len(runlog.read_metrics(out / runlog.METRICS_FILE)) // config.sweep_size if out.exists() else 0
         if done >= stages:
             continue
@@ -137,20 +152,56 @@ def job_summaries(run_dir: Path, curves: dict | None = None) -> list[dict]:
     from olbo_jax import plot, runlog
 
     meta = runlog.read_config(run_dir)
-    env = meta["config"]["env"]
     walls = _job_walls(run_dir)
+    return [_summary(run_dir.name, meta["config"], _job_card(meta), label, curve, walls)
+            for label, curve in (plot.curves([run_dir]) if curves is None else curves).items() if len(curve[0])]
+
+
+def pooled_summaries(run_dirs: list[Path], curves: dict[Path, dict]) -> list[tuple[dict, dict]]:
+    """A curve whose seeds are split over several jobs of ``run_dirs`` (olbo-720k's parts): its pooled
+    curve (:func:`olbo_jax.plot.curves` of the parts, over the stages every seed has reached) as a
+    :func:`job_summaries` row, with that curve as ``{label: curve}``.
+
+    Its ``job`` names the parts (``a+b``), its ``wall_s`` is their stage times summed (the device seconds
+    the curve took, in separate programs, perhaps sittings), its ``card`` each part's.
+    ``curves``: each folder's own :func:`olbo_jax.plot.curves`.
+    """
+    from olbo_jax import plot, runlog
+
+    parts: dict[str, list[Path]] = {}
+    for d in run_dirs:
+        for label in curves[d]:
+            parts.setdefault(label, []).append(d)
     out = []
-    for label, (x, mean, std, n) in (plot.curves([run_dir]) if curves is None else curves).items():
-        if not len(x):
+    for label, dirs in parts.items():
+        if len(dirs) < 2:
             continue
-        out.append({
-            "job": run_dir.name, "env": env, "algo": label.split(" (")[0], "label": label, "seeds": n,
-            "episode_length": meta["config"]["episode_length"], "warmup_steps": _warmup_steps(meta["config"]),
-            "curve": _curve_name(label, env),
-            "card": meta.get("device_kind", meta.get("devices", ["?"])[0]),
-            **_curve_summary(x, mean, std, walls, REACH.get(env, float("inf"))),
-        })
+        curve = plot.curves(dirs)[label]
+        if not len(curve[0]):
+            continue
+        walls = [_job_walls(d) for d in dirs]
+        k = min(map(len, walls))
+        metas = [runlog.read_config(d) for d in dirs]
+        card = " + ".join(dict.fromkeys(map(_job_card, metas)))
+        out.append((_summary("+".join(d.name for d in dirs), metas[0]["config"], card, label, curve,
+                             np.sum([w[:k] for w in walls], axis=0)), {label: curve}))
     return out
+
+
+def _job_card(meta: dict) -> str:
+    return meta.get("device_kind", meta.get("devices", ["?"])[0])
+
+
+def _summary(job: str, config: dict, card: str, label: str, curve: tuple, walls: np.ndarray) -> dict:
+    """One table row: ``curve`` (``(x, mean, std, seeds)``) of ``label`` in ``job``, its wall seconds ``walls``."""
+    env = config["env"]
+    x, mean, std, n = curve
+    return {
+        "job": job, "env": env, "algo": label.split(" (")[0], "label": label, "seeds": n,
+        "episode_length": config["episode_length"], "warmup_steps": _warmup_steps(config),
+        "curve": _curve_name(label, env), "card": card,
+        **_curve_summary(x, mean, std, walls, REACH.get(env, float("inf"))),
+    }
 
 
 def _warmup_steps(config: dict) -> int:
@@ -352,10 +403,16 @@ CLAIM_STEP_TOLERANCE = 0.1
 
 
 def pool_curve(pool: dict, summary: dict, job_curves: dict) -> None:
-    """Adds a table row's curve (``summary``, of :func:`job_summaries` or :func:`sac_summary`; its job's
-    ``curves``) to :func:`claims`' ``pool``, unless a curve of that env, episode length and name is in it."""
-    pool.setdefault((summary["env"], summary["episode_length"], summary["curve"]),
-                    (summary["job"], *job_curves[summary["label"]], summary["warmup_steps"]))
+    """Adds a table row's curve (``summary``, of :func:`job_summaries`, :func:`pooled_summaries` or
+    :func:`sac_summary`; its job's ``curves``) to :func:`claims`' ``pool``, where no curve of that env,
+    episode length and name reaching as far with as many seeds is in it: a claim reads the curve that goes
+    furthest (olbo-720k's OLBO over figure1's 6 stages), then the one with the most seeds (a split job's
+    pooled curve over its parts)."""
+    key = (summary["env"], summary["episode_length"], summary["curve"])
+    entry = (summary["job"], *job_curves[summary["label"]], summary["warmup_steps"])
+    old = pool.get(key)
+    if old is None or (entry[1][-1], entry[4]) > (old[1][-1], old[4]):
+        pool[key] = entry
 
 
 def claims(pool: dict[tuple[str, int, str], tuple]) -> list[dict]:
@@ -424,7 +481,7 @@ def report(root: Path, results: Path) -> list[dict]:
     table = ["| env | algo | seeds | env steps | final return | best return (at steps) | steps to reach (wall) | wall s | card |",
              "|---|---|---|---|---|---|---|---|---|"]
     summaries = []
-    pool: dict[tuple[str, int, str], tuple] = {}  # every curve, for the claims (a name's first job wins)
+    pool: dict[tuple[str, int, str], tuple] = {}  # every curve, for the claims (pool_curve: the furthest wins)
     for figure in PREFIX:
         curves = {d: plot.curves([d]) for d in figure_dirs(root, figure) if (d / "metrics.jsonl").exists()}
         dirs = [d for d, c in curves.items() if any(len(x) for x, *_ in c.values())]
@@ -436,19 +493,21 @@ def report(root: Path, results: Path) -> list[dict]:
         refs = {root / r: runlog.read_config(root / r)["config"]["env"]
                 for r in REFERENCE.get(figure, ()) if (root / r / "metrics.jsonl").exists()}
         extra = {k: v for k, v in sac_curve(root).items() if k == SAC_LABEL} if figure == "horizon1000" else {}
+        pooled = pooled_summaries(dirs, curves)
         for env, env_dirs in by_env.items():
             env_refs = [r for r, ref_env in refs.items() if ref_env == env]
             plot.plot_runs(env_dirs + env_refs, output=results / f"{figure}-{env}.png", extra=extra)
         with open(results / f"{figure}.csv", "w", newline="") as f:
             w = csv.writer(f)
             w.writerow(["job", "curve", "env_steps", "mean_eval_return", "std_eval_return", "seeds"])
-            # each job's curves, then the peer's (its seeds' folders as the job)
-            for job, job_curves in [*((d.name, curves[d]) for d in dirs), (f"{SAC_PREFIX}*", extra)]:
+            # each job's curves, then a split job's pooled ones, then the peer's (its seeds' folders as the job)
+            for job, job_curves in [*((d.name, curves[d]) for d in dirs), *((s["job"], c) for s, c in pooled),
+                                    (f"{SAC_PREFIX}*", extra)]:
                 for label, (x, mean, std, n) in job_curves.items():
                     for xi, mi, si in zip(x, mean, std):
                         w.writerow([job, label, int(xi), f"{mi:.4f}", f"{si:.4f}", n])
         peer = [(s, extra) for s in sac_summary(root)] if figure == "horizon1000" else []
-        for summary, job_curves in [(s, curves[d]) for d in dirs for s in job_summaries(d, curves[d])] + peer:
+        for summary, job_curves in [(s, curves[d]) for d in dirs for s in job_summaries(d, curves[d])] + pooled + peer:
             summaries.append(dict(summary, figure=figure))
             table.append(_row(summaries[-1]))
             pool_curve(pool, summary, job_curves)

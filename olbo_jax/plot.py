@@ -20,8 +20,10 @@ def curves(
 
     Runs that share algorithm (an ``mb-trpo`` run counts as its loss's baseline), env and every swept or
     non-default hyperparameter (they differ only in the seed) form one curve, across folders too (the ``process-I``
-    folders of a multi-host run); a stage enters a curve only when every seed of it has reached that
-    stage. Failed (masked) runs are left out.
+    folders of a multi-host run, or a job's seeds split over several programs); a stage enters a curve only
+    when every seed of it has reached that stage. Failed (masked) runs are left out. A seed of one curve in
+    two folders (a rerun) is a ``RunDirError``: averaged in, one of its two runs would silently replace
+    the other.
 
     A row's x is ``eval_env_steps`` where it has one (``eval_with_collect``: the steps the evaluated
     policy was trained on, 0 for the first row), else ``env_steps``. A run's line of
@@ -29,6 +31,7 @@ def curves(
     ``env_steps`` exceed the x of the run's last row.
     """
     groups: dict[str, dict[int, dict[int, tuple[int, float]]]] = defaultdict(lambda: defaultdict(dict))
+    owner: dict[tuple[str, int], Path] = {}  # (label, seed) -> the folder its rows came from
     for run_dir in map(Path, run_dirs):
         config_path = run_dir / runlog.CONFIG_FILE
         if not config_path.exists():
@@ -41,6 +44,9 @@ def curves(
             if row.get(metric) is None or row.get("failed"):
                 continue
             label = _label(row, config, shown)
+            if owner.setdefault((label, row["seed"]), run_dir) != run_dir:
+                raise RunDirError(f"seed {row['seed']} of {label} is in both {owner[label, row['seed']]} and {run_dir}: "
+                                  "a seed run again is another sample, not more of one curve")
             groups[label][row["stage"]][row["seed"]] = (row.get("eval_env_steps", row["env_steps"]), row[metric])
             last[label, row["seed"]] = max(row["stage"], last.get((label, row["seed"]), row["stage"]))
         for row in runlog.read_metrics(run_dir / runlog.FINAL_EVAL_FILE):

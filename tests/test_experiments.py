@@ -84,6 +84,12 @@ def test_every_job_of_every_figure_is_a_valid_paper_config(tmp_path, monkeypatch
     assert five.olbo_block_cg and five.olbo_model_kl_weight == (1.0,) and five.sweep_size == 5
     swimmer = configs["abl-swimmer-olbo-block-cg"]
     assert swimmer.env == "swimmer" and swimmer.olbo_block_cg and swimmer.sweep_size == 5
+    # olbo-720k: each method's Figure 1 seeds split over two jobs of the paper's 24 stages, none in both
+    parts = {name: configs[name] for name, *_ in figures.FIGURES["olbo-720k"]}
+    assert sorted((c.olbo_block_cg, c.seeds) for c in parts.values()) == [
+        (False, (0, 1, 2)), (False, (3, 4)), (True, (0, 1, 2)), (True, (3, 4))]
+    assert {(c.algo, c.env, c.stages) for c in parts.values()} == {("olbo", "halfcheetah", 1)}
+    assert configs["olbo-720k-halfcheetah-block-cg-seeds-3-4"].sweep_size == 2
     bound = configs["abl-halfcheetah-l1-obs-bound"]
     assert bound.imagine_obs_bound == (0.0, 10.0) and bound.algo == "l1-mb-trpo" and bound.sweep_size == 6
     dg, mean_term = configs["abl-noisy-l1-dg-bounded"], configs["abl-noisy-l1-dg-bounded-mean-term"]
@@ -144,6 +150,46 @@ def test_runs_that_differ_in_a_fixed_setting_are_two_curves(tmp_path):
     assert finals == {"l1-mb-trpo (noisy-halfcheetah) dg_coef=0.001": (1.0, 2),
                       "l1-mb-trpo (noisy-halfcheetah) dg_coef=0.001, imagine_obs_bound=10": (7.0, 2),
                       "l1-mb-trpo (noisy-halfcheetah) dg_coef=0.001, dg_max_weight=0": (3.0, 2)}
+
+
+def test_a_seed_in_two_folders_of_one_curve_is_refused(tmp_path):
+    """Folders of one curve with distinct seeds pool (a job split over programs); a seed run again in a second
+    folder is another sample of it, which a curve must not silently take in place of the first."""
+    from olbo_jax import plot
+    from olbo_jax.runlog import RunDirError
+
+    _fake_run(tmp_path, "a", "swimmer", "olbo", (0.0, 1.0), seeds=(0, 1))
+    _fake_run(tmp_path, "b", "swimmer", "olbo", (0.0, 4.0), seeds=(2,))
+    ((x, mean, _, n),) = plot.curves([tmp_path / "a", tmp_path / "b"]).values()
+    assert n == 3 and list(mean) == [0.0, 2.0]
+    _fake_run(tmp_path, "again", "swimmer", "olbo", (0.0, 7.0), seeds=(1,))
+    with pytest.raises(RunDirError, match="seed 1 of olbo \\(swimmer\\) is in both"):
+        plot.curves([tmp_path / "a", tmp_path / "again"])
+
+
+def test_a_job_split_over_programs_is_one_pooled_row_that_the_claims_read(tmp_path):
+    """olbo-720k's two parts of one method (seeds 0-2 and 3-4) get their own rows and a pooled 5-seed one,
+    worked out by hand: its wall is the parts' stage times summed, and a claim reads it rather than a part
+    or figure1's shorter OLBO job."""
+    import numpy as np
+
+    root = tmp_path / "runs"
+    value = {0: 10.0, 1: 20.0, 2: 30.0, 3: 40.0, 4: 60.0}  # by seed, at the second stage
+    for name, seeds in (("olbo-720k-halfcheetah-seeds-0-2", (0, 1, 2)), ("olbo-720k-halfcheetah-seeds-3-4", (3, 4))):
+        _fake_run(root, name, "halfcheetah", "olbo", lambda k, r: value[r["seed"]] * k, seeds=seeds, warmup_stages=0)
+    _fake_run(root, "fig1-halfcheetah-olbo", "halfcheetah", "olbo", (0.0, 99.0), step=40, seeds=(0, 1, 2, 3, 4), warmup_stages=0)
+    _fake_run(root, "fig1-halfcheetah-mb-trpo", "halfcheetah", "mb-trpo", (0.0, 5.0), seeds=(0, 1, 2, 3, 4), model_loss=("l1",))
+    summaries = figures.report(root, tmp_path / "results")
+    rows = {s["job"]: s for s in summaries if s["figure"] == "olbo-720k"}
+    pooled = rows["olbo-720k-halfcheetah-seeds-0-2+olbo-720k-halfcheetah-seeds-3-4"]
+    assert (pooled["seeds"], pooled["curve"], pooled["env_steps"]) == (5, "olbo", 160)
+    assert np.allclose(pooled["final"], (32.0, np.std(list(value.values()))))
+    assert pooled["wall_s"] == 4.0  # 2 stages of 1 s in each of the 2 programs
+    assert [rows[n]["seeds"] for n in sorted(rows) if "+" not in n] == [3, 2]
+    claims = (tmp_path / "results" / "claims.md").read_text()
+    assert f"| OLBO beats L1-MB-TRPO | halfcheetah, 20-step episodes | 160 | 32.0 +- 17.2 (5) | 5.0 +- 0.0 (5) |" in claims
+    csv_rows = (tmp_path / "results" / "olbo-720k.csv").read_text().splitlines()
+    assert f"{pooled['job']},olbo (halfcheetah),160,32.0000,{np.std(list(value.values())):.4f},5" in csv_rows
 
 
 def test_report_draws_a_figures_reference_runs_in_its_plot_only(tmp_path, monkeypatch):
