@@ -187,7 +187,7 @@ def test_a_job_split_over_programs_is_one_pooled_row_that_the_claims_read(tmp_pa
     assert pooled["wall_s"] == 4.0  # 2 stages of 1 s in each of the 2 programs
     assert [rows[n]["seeds"] for n in sorted(rows) if "+" not in n] == [3, 2]
     claims = (tmp_path / "results" / "claims.md").read_text()
-    assert f"| OLBO beats L1-MB-TRPO | halfcheetah, 20-step episodes | 160 | 32.0 +- 17.2 (5) | 5.0 +- 0.0 (5) |" in claims
+    assert "| OLBO beats L1-MB-TRPO | halfcheetah, 20-step episodes | 160 | 32.0 +- 17.2 (5) | 5.0 +- 0.0 (5) |" in claims
     csv_rows = (tmp_path / "results" / "olbo-720k.csv").read_text().splitlines()
     assert f"{pooled['job']},olbo (halfcheetah),160,32.0000,{np.std(list(value.values())):.4f},5" in csv_rows
 
