@@ -93,6 +93,7 @@ while [ $# -gt 0 ]; do
 done
 kill $packer 2>/dev/null; pack
 [ -n "$(ls /tmp/r200k)" ] && tar czf "$OUT/run200k.tgz" -C /tmp/r200k .  # at most 8 files come back: one archive
-# the logs of the commands that ran; a call without a figure (sitting 27's sac) has no figures.log, which
-# made tail the script's last command and its exit status 1
-for log in suite.log:40 figures.log:15; do [ ! -f "$OUT/${log%:*}" ] || tail -"${log#*:}" "$OUT/${log%:*}"; done
+# the logs of the commands that ran, each only if its command did: a tail of a missing log was the
+# script's last command and made its exit status 1 (sitting 27's sac-only call)
+[ ! -f "$OUT/suite.log" ] || tail -40 "$OUT/suite.log"
+[ ! -f "$OUT/figures.log" ] || tail -15 "$OUT/figures.log"
