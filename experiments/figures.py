@@ -405,13 +405,13 @@ CLAIM_STEP_TOLERANCE = 0.1
 def pool_curve(pool: dict, summary: dict, job_curves: dict) -> None:
     """Adds a table row's curve (``summary``, of :func:`job_summaries`, :func:`pooled_summaries` or
     :func:`sac_summary`; its job's ``curves``) to :func:`claims`' ``pool``, where no curve of that env,
-    episode length and name reaching as far with as many seeds is in it: a claim reads the curve that goes
-    furthest (olbo-720k's OLBO over figure1's 6 stages), then the one with the most seeds (a split job's
-    pooled curve over its parts)."""
+    episode length and name with as many seeds reaching as far is in it: a claim reads the curve with the
+    most seeds (a split job's pooled curve over its parts, not one part that has run further), then the one
+    that goes furthest (olbo-720k's OLBO over figure1's 6 stages, once all its seeds have)."""
     key = (summary["env"], summary["episode_length"], summary["curve"])
     entry = (summary["job"], *job_curves[summary["label"]], summary["warmup_steps"])
     old = pool.get(key)
-    if old is None or (entry[1][-1], entry[4]) > (old[1][-1], old[4]):
+    if old is None or (entry[4], entry[1][-1]) > (old[4], old[1][-1]):
         pool[key] = entry
 
 
@@ -481,7 +481,7 @@ def report(root: Path, results: Path) -> list[dict]:
     table = ["| env | algo | seeds | env steps | final return | best return (at steps) | steps to reach (wall) | wall s | card |",
              "|---|---|---|---|---|---|---|---|---|"]
     summaries = []
-    pool: dict[tuple[str, int, str], tuple] = {}  # every curve, for the claims (pool_curve: the furthest wins)
+    pool: dict[tuple[str, int, str], tuple] = {}  # every curve, for the claims (pool_curve: the most seeds, then the furthest, wins)
     for figure in PREFIX:
         curves = {d: plot.curves([d]) for d in figure_dirs(root, figure) if (d / "metrics.jsonl").exists()}
         dirs = [d for d, c in curves.items() if any(len(x) for x, *_ in c.values())]

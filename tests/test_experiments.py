@@ -192,6 +192,29 @@ def test_a_job_split_over_programs_is_one_pooled_row_that_the_claims_read(tmp_pa
     assert f"{pooled['job']},olbo (halfcheetah),160,32.0000,{np.std(list(value.values())):.4f},5" in csv_rows
 
 
+def test_a_claim_reads_the_curve_with_most_seeds_then_the_furthest():
+    """A split job whose 2-seed part has run to 720k while its 3-seed part stopped at 300k: the claim reads
+    the pooled 5 seeds at 300k, not 2 seeds further on; of curves with equal seeds, the one that goes
+    furthest (the 720k pool once both parts are done, over figure1's 180k one). In either order of arrival."""
+    import itertools
+
+    import numpy as np
+
+    def curve(job, seeds, last):
+        x = np.arange(30_000, last + 1, 30_000)
+        return ({"env": "halfcheetah", "episode_length": 100, "curve": "olbo", "job": job, "label": "olbo (halfcheetah)",
+                 "warmup_steps": 90_000}, {"olbo (halfcheetah)": (x, x / 1e3, x * 0, seeds)})
+
+    for arrivals, kept in ((("part-3-4", 2, 720_000), ("pooled", 5, 300_000), ("fig1", 5, 180_000)), "pooled"), \
+                          ((("fig1", 5, 180_000), ("pooled", 5, 720_000), ("part-0-2", 3, 720_000)), "pooled"), \
+                          ((("fig1", 5, 180_000), ("part-3-4", 4, 720_000)), "fig1"):
+        for order in itertools.permutations(arrivals):
+            pool = {}
+            for job, seeds, last in order:
+                figures.pool_curve(pool, *curve(job, seeds, last))
+            assert pool["halfcheetah", 100, "olbo"][0] == kept, order
+
+
 def test_report_draws_a_figures_reference_runs_in_its_plot_only(tmp_path, monkeypatch):
     """The ablation's plot of each env carries that env's Figure 1 curves; its table and CSV hold its own runs."""
     from olbo_jax import plot
