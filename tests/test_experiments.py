@@ -207,7 +207,7 @@ def test_a_claim_reads_the_curve_with_most_seeds_then_the_furthest():
 
     for arrivals, kept in ((("part-3-4", 2, 720_000), ("pooled", 5, 300_000), ("fig1", 5, 180_000)), "pooled"), \
                           ((("fig1", 5, 180_000), ("pooled", 5, 720_000), ("part-0-2", 3, 720_000)), "pooled"), \
-                          ((("fig1", 5, 180_000), ("part-3-4", 4, 720_000)), "fig1"):
+                          ((("fig1", 5, 180_000), ("four-seeds", 4, 720_000)), "fig1"):
         for order in itertools.permutations(arrivals):
             pool = {}
             for job, seeds, last in order:
