@@ -72,8 +72,8 @@ FIGURES = {
     # paper's shared CG and with one CG per block. Figure 1's 5 seeds in one program take about 1,800 s of
     # GPU (21 joint stages of 81 s on an H100), more than a session's device time, and a job resumes only
     # on the machine that holds its checkpoint (43 MB a seed; a call brings back 64 MB), so each method's
-    # seeds are split over two programs, 3 and 2 seeds, each one session's job (about 1,400 and 1,150 s,
-    # estimated from the 4- and 5-run joint stages). report pools a method's parts into one 5-seed curve:
+    # seeds are split over two programs, 3 and 2 seeds, each one session's job (about 1,310 and 1,050 s of
+    # stage time, measured on an H100 in sitting 28, experiments/RESULTS.md). report pools a method's parts into one 5-seed curve:
     # distinct seeds of one config, each an independent draw whichever program or machine ran it
     "olbo-720k": [(f"olbo-720k-halfcheetah{variant}-seeds-{seeds[0]}-{seeds[-1]}", "halfcheetah", "olbo", seeds, 24, overrides)
                   for variant, overrides in (("", {}), ("-block-cg", {"olbo_block_cg": True}))
@@ -410,8 +410,8 @@ def pool_curve(pool: dict, summary: dict, job_curves: dict) -> None:
     that goes furthest (olbo-720k's OLBO over figure1's 6 stages, once all its seeds have)."""
     key = (summary["env"], summary["episode_length"], summary["curve"])
     entry = (summary["job"], *job_curves[summary["label"]], summary["warmup_steps"])
-    old = pool.get(key)
-    if old is None or (entry[4], entry[1][-1]) > (old[4], old[1][-1]):
+    rank = lambda e: (e[4], e[1][-1])  # noqa: E731 (seeds, last env step) of a (job, x, mean, std, seeds, warm-up)
+    if key not in pool or rank(entry) > rank(pool[key]):
         pool[key] = entry
 
 
