@@ -84,12 +84,13 @@ def test_every_job_of_every_figure_is_a_valid_paper_config(tmp_path, monkeypatch
     assert five.olbo_block_cg and five.olbo_model_kl_weight == (1.0,) and five.sweep_size == 5
     swimmer = configs["abl-swimmer-olbo-block-cg"]
     assert swimmer.env == "swimmer" and swimmer.olbo_block_cg and swimmer.sweep_size == 5
-    # olbo-720k: each method's Figure 1 seeds split over two jobs of the paper's 24 stages, none in both
+    # olbo-720k: each method's Figure 1 seeds split over three jobs of the paper's 24 stages, none in two
     parts = {name: configs[name] for name, *_ in figures.FIGURES["olbo-720k"]}
     assert sorted((c.olbo_block_cg, c.seeds) for c in parts.values()) == [
-        (False, (0, 1, 2)), (False, (3, 4)), (True, (0, 1, 2)), (True, (3, 4))]
+        (False, (0,)), (False, (1, 2)), (False, (3, 4)), (True, (0,)), (True, (1, 2)), (True, (3, 4))]
     assert {(c.algo, c.env, c.stages) for c in parts.values()} == {("olbo", "halfcheetah", 1)}
     assert configs["olbo-720k-halfcheetah-block-cg-seeds-3-4"].sweep_size == 2
+    assert configs["olbo-720k-halfcheetah-block-cg-seed-0"].sweep_size == 1
     bound = configs["abl-halfcheetah-l1-obs-bound"]
     assert bound.imagine_obs_bound == (0.0, 10.0) and bound.algo == "l1-mb-trpo" and bound.sweep_size == 6
     dg, mean_term = configs["abl-noisy-l1-dg-bounded"], configs["abl-noisy-l1-dg-bounded-mean-term"]
