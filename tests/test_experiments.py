@@ -169,24 +169,26 @@ def test_a_seed_in_two_folders_of_one_curve_is_refused(tmp_path):
 
 
 def test_a_job_split_over_programs_is_one_pooled_row_that_the_claims_read(tmp_path):
-    """olbo-720k's two parts of one method (seeds 0-2 and 3-4) get their own rows and a pooled 5-seed one,
+    """olbo-720k's three parts of one method (seed 0, seeds 1-2 and 3-4) get their own rows and a pooled 5-seed one,
     worked out by hand: its wall is the parts' stage times summed, and a claim reads it rather than a part
     or figure1's shorter OLBO job."""
     import numpy as np
 
     root = tmp_path / "runs"
     value = {0: 10.0, 1: 20.0, 2: 30.0, 3: 40.0, 4: 60.0}  # by seed, at the second stage
-    for name, seeds in (("olbo-720k-halfcheetah-seeds-0-2", (0, 1, 2)), ("olbo-720k-halfcheetah-seeds-3-4", (3, 4))):
+    parts = (("olbo-720k-halfcheetah-seed-0", (0,)), ("olbo-720k-halfcheetah-seeds-1-2", (1, 2)),
+             ("olbo-720k-halfcheetah-seeds-3-4", (3, 4)))
+    for name, seeds in parts:
         _fake_run(root, name, "halfcheetah", "olbo", lambda k, r: value[r["seed"]] * k, seeds=seeds, warmup_stages=0)
     _fake_run(root, "fig1-halfcheetah-olbo", "halfcheetah", "olbo", (0.0, 99.0), step=40, seeds=(0, 1, 2, 3, 4), warmup_stages=0)
     _fake_run(root, "fig1-halfcheetah-mb-trpo", "halfcheetah", "mb-trpo", (0.0, 5.0), seeds=(0, 1, 2, 3, 4), model_loss=("l1",))
     summaries = figures.report(root, tmp_path / "results")
     rows = {s["job"]: s for s in summaries if s["figure"] == "olbo-720k"}
-    pooled = rows["olbo-720k-halfcheetah-seeds-0-2+olbo-720k-halfcheetah-seeds-3-4"]
+    pooled = rows["+".join(name for name, _ in parts)]
     assert (pooled["seeds"], pooled["curve"], pooled["env_steps"]) == (5, "olbo", 160)
     assert np.allclose(pooled["final"], (32.0, np.std(list(value.values()))))
-    assert pooled["wall_s"] == 4.0  # 2 stages of 1 s in each of the 2 programs
-    assert [rows[n]["seeds"] for n in sorted(rows) if "+" not in n] == [3, 2]
+    assert pooled["wall_s"] == 6.0  # 2 stages of 1 s in each of the 3 programs
+    assert [rows[n]["seeds"] for n in sorted(rows) if "+" not in n] == [1, 2, 2]
     claims = (tmp_path / "results" / "claims.md").read_text()
     assert "| OLBO beats L1-MB-TRPO | halfcheetah, 20-step episodes | 160 | 32.0 +- 17.2 (5) | 5.0 +- 0.0 (5) |" in claims
     csv_rows = (tmp_path / "results" / "olbo-720k.csv").read_text().splitlines()
