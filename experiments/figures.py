@@ -72,11 +72,10 @@ FIGURES = {
     # paper's shared CG and with one CG per block. Figure 1's 5 seeds in one program take about 1,800 s of
     # GPU (21 joint stages of 81 s on an H100), more than a session's device time, and a job resumes only
     # on the machine that holds its checkpoint (43 MB a seed; a call brings back 64 MB), so each method's
-    # seeds are split over programs of 1 and 2 seeds (748 and 874 s of stage time on an H200 in sitting 29,
-    # 884 s for the shared CG's 2 on another in sitting 30, 1,052 s for 2 seeds on an H100 in sitting 28,
-    # experiments/RESULTS.md): a 3-seed part (1,310 s on an
-    # H100) does not fit what a session keeps after failed starts. report pools a method's parts into one 5-seed curve: distinct seeds
-    # of one config, each an independent draw whichever program or machine ran it
+    # seeds are split over programs of 1 and 2 seeds, each of which fits one session (a 3-seed part does not
+    # fit what a session keeps after failed starts; the measured part costs are in experiments/RESULTS.md).
+    # report pools a method's parts into one 5-seed curve: distinct seeds of one config, each an independent
+    # draw whichever program or machine ran it
     "olbo-720k": [(f"olbo-720k-halfcheetah{variant}-" + (f"seeds-{seeds[0]}-{seeds[-1]}" if len(seeds) > 1 else f"seed-{seeds[0]}"),
                    "halfcheetah", "olbo", seeds, 24, overrides)
                   for variant, overrides in (("", {}), ("-block-cg", {"olbo_block_cg": True}))
