@@ -247,15 +247,24 @@ def norm_bound_kl(policy: Array, error: Array, rho_ref: Array, gamma, lipschitz,
 
 
 def kl_divergence(p: Array, q: Array) -> Array:
-    """KL(p, q) = sum_x p(x) log(p(x) / q(x)) over the last axis (0 log 0 = 0).
+    """KL(p, q) = sum_x p(x) log(p(x) / q(x)) over the last axis (0 log 0 = 0); >= 0 after rounding too.
+
+    Summed as ``sum_x [p log(p/q) - p + q]`` (the same for distributions, which sum to one), whose terms
+    are each >= 0: ``p (u - 1 + e^{-u})`` with ``u = log(p/q)`` where ``p > 0``, ``q`` where ``p = 0``.
+    The plain sum's terms cancel across x and leave a rounding error of +-1e-16 (down to -2.7e-16 for
+    policies equal up to rounding, NaN under the square root of eq. (4.3)); here the cancellation is
+    inside each term, ~u^2 / 2 at the computed u, and such policies give ~1e-32. Where ``u <= -1``
+    nothing cancels and the term is ``p u + q - p`` (``e^{-u}`` would overflow for a denormal ``p``).
 
     Args:
-      p, q: ``[..., n]``.
+      p, q: ``[..., n]`` distributions.
     Returns:
-      ``[...]``.
+      ``[...]``, ``inf`` where ``q = 0 < p``.
     """
-    safe_p = jnp.where(p > 0, p, 1.0)
-    return jnp.sum(jnp.where(p > 0, p * (jnp.log(safe_p) - jnp.log(q)), 0.0), axis=-1)
+    pos = p > 0
+    u = jnp.log(jnp.where(pos, p, 1.0)) - jnp.log(q)
+    terms = jnp.where(u > -1.0, p * (u + jnp.expm1(-u)), p * u + (q - p))
+    return jnp.maximum(jnp.sum(jnp.where(pos, terms, q), axis=-1), 0.0)
 
 
 def d_kl(policy: Array, policy_ref: Array, rho: Array) -> Array:

@@ -130,6 +130,51 @@ def test_kl_and_chi2_hand_worked():
     assert T.kl_divergence(p, p) == 0.0
 
 
+def _rounded_copies(seed, n=50, s=4, a=3):
+    """n pairs (pi, pi_ref) equal up to rounding: pi_ref is pi renormalised through exp and log."""
+    rng = np.random.default_rng(seed)
+    pi = _softmax(2.0 * rng.normal(size=(n, s, a)))
+    pi_ref = np.exp(np.log(pi))
+    pi_ref /= pi_ref.sum(-1, keepdims=True)
+    rho = rng.dirichlet(np.ones(s), size=n)
+    return jnp.asarray(pi), jnp.asarray(pi_ref), jnp.asarray(rho)
+
+
+def test_d_kl_of_policies_equal_up_to_rounding_is_zero():
+    """Issue #80: d_KL(pi, pi_ref) is 0 in math; it was NaN on 32 of these 50 pairs (16 the other way
+    round), the KL rounding to -2.7e-16, and 1e-8 (the root of the rounding error) on the others."""
+    pi, pi_ref, rho = _rounded_copies(80)
+    assert 0 < np.max(np.abs(pi - pi_ref)) <= 1e-15  # they differ, by rounding only
+    for p, q in ((pi, pi_ref), (pi_ref, pi)):
+        d = jax.vmap(T.d_kl)(p, q, rho)
+        assert np.all(np.isfinite(d)) and np.all(d <= 1e-12)
+        for form in ("pinsker", "paper"):
+            bound = jax.vmap(lambda x, y, r: T.rho_l1_bound(x, y, r, 0.9, form))(p, q, rho)
+            assert np.all(np.isfinite(bound)) and np.all(bound <= 1e-12)
+        assert np.all(T.kl_divergence(p, q) >= 0)
+
+
+def test_kl_divergence_matches_scipy_with_zero_probabilities():
+    """KL against scipy's rel_entr (an independent reference), with zeros (deterministic rows), a
+    denormal probability against a large one, and q = 0 < p (an infinite KL)."""
+    from scipy.special import rel_entr
+
+    rng, p, q = _random_distributions(80, 4, 500, alpha=0.3)
+    p, q = np.array(p), np.array(q)
+    p[:100, 1:] = 0.0  # deterministic p: probabilities 1 and 0
+    p[:100, 0] = 1.0
+    q[50:150, 2] = 0.0  # q = 0 where p = 0 (finite) and where p > 0 (infinite)
+    q[50:150] /= q[50:150].sum(-1, keepdims=True)
+    p[150:200] = np.array([1e-320, 0.3, 0.3, 0.4 - 1e-320])
+    p[200:250], q[200:250] = [1.0, 0.0, 0.0, 0.0], [0.0, 1.0, 0.0, 0.0]
+    ref = rel_entr(p, q).sum(-1)
+    got = np.asarray(T.kl_divergence(jnp.asarray(p), jnp.asarray(q)))
+    assert np.isinf(ref).sum() > 50
+    np.testing.assert_array_equal(np.isinf(got), np.isinf(ref))
+    finite = np.isfinite(ref)
+    np.testing.assert_allclose(got[finite], ref[finite], rtol=1e-12, atol=1e-15)
+
+
 # ----------------------------------------------------------------------------------------------
 # Lemma 4.3 (telescoping), with the measure and sign that make it an identity.
 
