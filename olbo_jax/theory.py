@@ -246,6 +246,21 @@ def norm_bound_kl(policy: Array, error: Array, rho_ref: Array, gamma, lipschitz,
 # Section 4.2: KL neighbourhood and the discrepancy bound D^G.
 
 
+def _expectation(weights: Array, values: Array) -> Array:
+    """E_{X ~ w}[f(X)] = sum_x w(x) f(x), with 0 * f(x) = 0 also where f(x) is infinite.
+
+    A state that the distribution never visits does not count (measure-theoretic 0 * inf = 0):
+    e.g. a KL or chi^2 that is infinite at a state of rho-probability 0, as for two deterministic
+    policies that differ only there, would otherwise make the whole expectation NaN.
+
+    Args:
+      weights: ``[n]`` distribution.  values: ``[n]``.
+    Returns:
+      scalar.
+    """
+    return weights @ jnp.where(weights > 0, values, 0.0)
+
+
 def kl_divergence(p: Array, q: Array) -> Array:
     """KL(p, q) = sum_x p(x) log(p(x) / q(x)) over the last axis (0 log 0 = 0); >= 0 after rounding too.
 
@@ -273,12 +288,14 @@ def d_kl(policy: Array, policy_ref: Array, rho: Array) -> Array:
     Eq. (4.3) takes ``rho = rho^pi`` (the new policy's real distribution); the proofs of
     Propositions 4.2 and 4.4 plug in ``rho^{pi_ref}``. Both are accepted here: pass the one you mean.
 
+    A state of probability 0 under ``rho`` adds 0 even where the KL is infinite (:func:`_expectation`).
+
     Args:
       policy, policy_ref: ``[S, A]``.  rho: ``[S]``.
     Returns:
       scalar.
     """
-    return rho @ jnp.sqrt(kl_divergence(policy, policy_ref))
+    return _expectation(rho, jnp.sqrt(kl_divergence(policy, policy_ref)))
 
 
 def epsilons(g_of_state: Array, rho_ref: Array) -> tuple[Array, Array]:
@@ -346,7 +363,7 @@ def chi2_transition(kernel_new: Array, kernel: Array, mu: Array) -> Array:
     Returns:
       scalar.
     """
-    return mu @ chi2_divergence(kernel_new, kernel)
+    return _expectation(mu, chi2_divergence(kernel_new, kernel))
 
 
 def chi2_cauchy_schwarz_bound(p: Array, q: Array, f: Array) -> Array:
@@ -414,7 +431,7 @@ def rho_l1_bound(policy: Array, policy_other: Array, rho: Array, gamma, form: st
         per_state = jnp.sqrt(kl_divergence(policy, policy_other))
     else:
         raise ValueError(f"unknown form {form!r}")
-    return k * (rho @ per_state)
+    return k * _expectation(rho, per_state)
 
 
 # ----------------------------------------------------------------------------------------------

@@ -175,6 +175,32 @@ def test_kl_divergence_matches_scipy_with_zero_probabilities():
     np.testing.assert_allclose(got[finite], ref[finite], rtol=1e-12, atol=1e-15)
 
 
+def test_d_kl_and_chi2_skip_states_of_probability_zero():
+    """0 * inf = 0 in an expectation: deterministic policies that differ only at unvisited states.
+
+    s0 -a0-> s0, -a1-> s1; s1 -a0-> s2, -a1-> s1; s2 absorbing; mu = s0. pi and pi' take a0 at s0, so
+    rho^pi = rho^{pi'} = (1, 0, 0); at s1 pi takes a0 and pi' a1: KL(pi(.|s1), pi'(.|s1)) = inf and
+    chi^2 of the kernels' rows at s1 is inf, with weight 0. d_KL = 0, chi^2_rho = 0, the bounds of
+    Corollary D.7 are 0 (and tight: ||rho^pi - rho^{pi'}||_1 = 0). These were NaN.
+    """
+    m = T.deterministic_model(jnp.array([[0, 1], [2, 1], [2, 2]]), 3)
+    mu, g = jnp.array([1.0, 0.0, 0.0]), 0.9
+    pi = jnp.array([[1.0, 0.0], [1.0, 0.0], [1.0, 0.0]])
+    pi2 = jnp.array([[1.0, 0.0], [0.0, 1.0], [1.0, 0.0]])
+    rho, rho2 = (T.discounted_state_distribution(p, m, mu, g) for p in (pi, pi2))
+    np.testing.assert_array_equal(rho, [1.0, 0.0, 0.0])
+    np.testing.assert_array_equal(rho2, [1.0, 0.0, 0.0])
+    assert np.isinf(T.kl_divergence(pi, pi2)[1])
+    assert T.d_kl(pi, pi2, rho) == 0.0 and T.d_kl(pi2, pi, rho2) == 0.0
+    for form in ("tv", "pinsker", "paper"):
+        assert T.rho_l1_bound(pi, pi2, rho, g, form) == 0.0
+    p, p2 = T.state_kernel(pi, m), T.state_kernel(pi2, m)
+    assert np.isinf(T.chi2_divergence(p2, p)[1])
+    assert T.chi2_transition(p2, p, rho) == 0.0
+    # Where the state is visited the infinities stay: mu = s1.
+    assert np.isinf(T.d_kl(pi, pi2, jnp.array([0.0, 1.0, 0.0])))
+
+
 # ----------------------------------------------------------------------------------------------
 # Lemma 4.3 (telescoping), with the measure and sign that make it an identity.
 
