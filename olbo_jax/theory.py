@@ -200,15 +200,19 @@ def coupling_prediction_error(phi: Array, model_hat: Array, model_star: Array, o
 def lipschitz_constant(values: Array, phi: Array, ord=2) -> Array:
     """Smallest L with |V(s) - V(s')| <= L ||phi(s) - phi(s')|| over the finite state set (4.1).
 
+    Only pairs with ``V(s) != V(s')`` constrain L: two states at the same embedding (a zero-norm
+    difference) with equal values hold for every L (they used to give 0 / 0 = NaN), with unequal values
+    for none (``inf``).
+
     Args:
-      values: ``[S]``.  phi: ``[S, d]`` with distinct rows.
+      values: ``[S]``.  phi: ``[S, d]``.
     Returns:
       scalar.
     """
     dist = jnp.linalg.norm(phi[:, None, :] - phi[None, :, :], ord=ord, axis=-1)
     dv = jnp.abs(values[:, None] - values[None, :])
-    off = ~jnp.eye(values.shape[0], dtype=bool)
-    return jnp.max(jnp.where(off, dv / jnp.where(off, dist, 1.0), 0.0))
+    binds = dv > 0
+    return jnp.max(jnp.where(binds, dv / jnp.where(binds, dist, 1.0), 0.0))
 
 
 def norm_bound(policy: Array, error: Array, rho: Array, gamma, lipschitz) -> Array:

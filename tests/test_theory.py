@@ -251,6 +251,23 @@ def test_lipschitz_constant_hand_worked():
         T.lipschitz_constant(jnp.array([0.0, 1.0, 3.0]), jnp.array([[0.0], [1.0], [2.0]])), 2.0)
 
 
+def test_lipschitz_constant_with_a_zero_norm_difference():
+    """Two states at one embedding: with equal values they constrain no L (was 0 / 0 = NaN), with
+    unequal ones no L holds (inf). Reference: the definition (4.1) by brute force over the pairs."""
+    # V = [2, 2, 0, 5] at phi = 0, 0, 1, 3: slopes 2, 2, 1, 1, 2.5 -> L = 2.5.
+    phi = jnp.array([[0.0], [0.0], [1.0], [3.0]])
+    np.testing.assert_allclose(T.lipschitz_constant(jnp.array([2.0, 2.0, 0.0, 5.0]), phi), 2.5, rtol=1e-15)
+    assert np.isinf(T.lipschitz_constant(jnp.array([2.0, 1.0, 0.0, 5.0]), phi))
+    rng = np.random.default_rng(80)
+    for _ in range(20):
+        base = rng.normal(size=(4, 2))
+        phi = base[rng.integers(0, 4, size=7)]  # 7 states on 4 points: repeated rows
+        v = np.sin(phi @ np.array([1.0, -2.0]))  # a function of phi: equal on repeated rows
+        pairs = [(i, j) for i in range(7) for j in range(7) if np.any(phi[i] != phi[j])]
+        ref = max(abs(v[i] - v[j]) / np.linalg.norm(phi[i] - phi[j]) for i, j in pairs)
+        np.testing.assert_allclose(T.lipschitz_constant(jnp.asarray(v), jnp.asarray(phi)), ref, rtol=1e-13)
+
+
 @pytest.mark.parametrize("s,a", SHAPES)
 def test_prop_4_1_stochastic_with_coupling_error(s, a):
     b = _batch(3, s, a)
