@@ -60,10 +60,17 @@ def _boolean(text: str) -> bool:
 # fields with their own options (or none) in ``olbo train``
 _EXPLICIT = ("env", "algo", "preset", "seeds", "stages")
 
+_PHYSICS_HELP = (
+    "the physics engine: warp (MJX's Warp implementation: CUDA GPUs, needs warp-lang, pip install "
+    '".[gpu]"), mujoco (C MuJoCo on host threads: the fast one on a CPU), jax (MJX\'s JAX implementation), '
+    "auto (default: warp on a CUDA GPU with warp-lang, else mujoco); config.json names the one that ran"
+)
+
 
 def _add_config_options(parser: argparse.ArgumentParser) -> None:
     """One ``--field-name`` option per :class:`~olbo_jax.config.Config` field, defaulting to the preset's."""
     from olbo_jax import config as cfg
+    from olbo_jax.envs import physics
 
     paper, smoke = cfg.Config(), cfg.preset_values("smoke", "halfcheetah")
     paper_eps = cfg.preset_values("paper", "swimmer")["episodes_per_stage"]
@@ -84,7 +91,9 @@ def _add_config_options(parser: argparse.ArgumentParser) -> None:
             value = smoke[f.name]
             shown = f"{shown}; smoke: {' '.join(map(str, value)) if isinstance(value, tuple) else value}"
         kwargs: dict = {"default": None, "dest": f.name, "help": f"default: {shown}"}
-        if f.name in cfg.SWEEPABLE:
+        if f.name == "physics":
+            kwargs.update(type=str, metavar="{" + ",".join(physics.ENGINES) + "}", help=_PHYSICS_HELP)
+        elif f.name in cfg.SWEEPABLE:
             kwargs.update(type=_number, nargs="+", metavar="X")
         elif f.name == "model_loss":
             kwargs.update(type=str, nargs="+", metavar="NORM",
@@ -154,6 +163,7 @@ def _build_parser() -> argparse.ArgumentParser:
     demo.add_argument("--episodes", type=_positive_int, default=16, help="parallel episodes")
     demo.add_argument("--steps", type=_positive_int, default=50, help="steps per episode")
     demo.add_argument("--seed", type=int, default=0)
+    demo.add_argument("--physics", default="auto", metavar="{" + ",".join(envs.ENGINES) + "}", help=_PHYSICS_HELP)
     return parser
 
 
@@ -167,7 +177,10 @@ def _cmd_rollout(args) -> int:
         return jnp.zeros(obs.shape[:-1] + (params,))
 
     for name in args.env:
-        env = envs.make(name, episode_length=args.steps)
+        try:
+            env = envs.make(name, episode_length=args.steps, physics=args.physics)
+        except envs.PhysicsUnavailable as err:
+            raise UsageError(f"olbo rollout: {err}") from None
         run = jax.jit(
             lambda key, env=env: rollout.collect(
                 env, zero_policy, env.action_size, key, num_episodes=args.episodes
@@ -182,7 +195,7 @@ def _cmd_rollout(args) -> int:
         ret = rollout.episode_returns(tr)
         steps = args.episodes * args.steps
         print(
-            f"{name:18s} obs {env.observation_size:2d} act {env.action_size}  "
+            f"{name:18s} {env.physics:6s} obs {env.observation_size:2d} act {env.action_size}  "
             f"return {float(ret.mean()):8.3f} +- {float(ret.std()):6.3f}  "
             f"{steps / run_s:9.0f} env steps/s  (first call incl. compile {compile_s:.1f} s)",
             flush=True,

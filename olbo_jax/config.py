@@ -59,6 +59,9 @@ class Config:
     """Everything a run needs. Sizes are static; :data:`SWEEPABLE` fields are tuples of values."""
 
     env: str = "halfcheetah"
+    # physics engine (olbo_jax.envs.physics): jax, warp, mujoco, or auto (Warp on a CUDA GPU with warp-lang,
+    # else C MuJoCo); make_config resolves auto, so config.json names the engine that ran
+    physics: str = "auto"
     algo: str = "l1-mb-trpo"
     preset: str = "paper"
     seeds: tuple[int, ...] = (0,)
@@ -147,6 +150,7 @@ class Config:
     def from_json(cls, data: dict[str, Any]) -> "Config":
         known = {f.name: f for f in dataclasses.fields(cls)}
         kwargs = {k: (tuple(v) if isinstance(v, list) else v) for k, v in data.items() if k in known}
+        kwargs.setdefault("physics", "jax")  # a run from before the engine choice ran MJX's JAX engine
         return cls(**kwargs)
 
     @property
@@ -298,6 +302,7 @@ def preset_values(preset: str, env: str) -> dict[str, Any]:
 def make_config(env: str, algo: str, preset: str = "paper", **overrides: Any) -> Config:
     """The resolved config: defaults, then the preset, then ``overrides``; validated."""
     from olbo_jax import envs  # late: the env registry imports MJX
+    from olbo_jax.envs import physics
 
     if env not in envs.names():
         raise ConfigError(f"unknown env {env!r}; known envs: {', '.join(envs.names())}")
@@ -314,6 +319,10 @@ def make_config(env: str, algo: str, preset: str = "paper", **overrides: Any) ->
     for name in ("seeds", "model_hidden", "policy_hidden", "dg_critic_hidden", "model_loss", *SWEEPABLE):
         if name in values:
             values[name] = tuple(values[name])
+    try:
+        values["physics"] = physics.resolve(values.get("physics", "auto"))
+    except physics.PhysicsUnavailable as err:
+        raise ConfigError(str(err)) from None
     config = Config(env=env, algo=algo, preset=preset, **values)
     validate(config)
     return config

@@ -26,8 +26,14 @@ from olbo_jax.stage import Stage, TrainState, make_stage
 
 
 def make_env(config: Config):
-    """The env of ``config`` with its episode length."""
-    return envs.make(config.env, episode_length=config.episode_length)
+    """The env of ``config`` with its episode length and physics engine."""
+    return envs.make(config.env, episode_length=config.episode_length, physics=config.physics)
+
+
+def compiler_options(env) -> dict[str, Any] | None:
+    """XLA options for programs that step ``env``: Warp's kernels run as CUDA graphs of any size, as MJX's
+    own Warp benchmark compiles them (``xla_gpu_graph_min_graph_size`` 1)."""
+    return {"xla_gpu_graph_min_graph_size": 1} if getattr(env, "physics", None) == "warp" else None
 
 
 def devices_for(num_runs: int, devices: Sequence[jax.Device] | None = None) -> list[jax.Device]:
@@ -88,6 +94,7 @@ class Sweep:
         # donation lets XLA update the buffer in place; the CPU backend ignores it with a warning
         donate = (0,) if self.devices[0].platform != "cpu" else ()
         s, rep = self.sharding, NamedSharding(self.mesh, PartitionSpec())
+        opts = compiler_options(self.env)
         self._init = jax.jit(jax.vmap(self.stage.init), out_shardings=s)
         # every phase and the fused step take the stage counter unbatched (in_axes None): every run of a
         # sweep is at the same stage, so OLBO's warm-up/joint ``lax.cond`` stays a branch under vmap
@@ -95,7 +102,7 @@ class Sweep:
         st = self.stage
         self._programs = {
             name: jax.jit(jax.vmap(p, in_axes=(0, 0, None)), in_shardings=(s, s, rep), out_shardings=(s, s),
-                          donate_argnums=donate)
+                          donate_argnums=donate, compiler_options=opts)
             for name, p in zip((*st.phase_names, "step"), (st.collect, st.fit_model, st.improve_policy, st.evaluate, st.step))
         }
 

@@ -35,11 +35,12 @@ def pytest_collection_modifyitems(config, items):
 
 
 class CompiledEnv:
-    """An env with jitted single-env ``reset`` and ``step`` (MJX compiles cost ~10 s each on a CPU)."""
+    """An env on MJX's JAX engine with jitted single-env ``reset`` and ``step`` (~10 s each to compile on
+    a CPU): tests/test_envs.py checks that engine; tests/test_physics.py the others."""
 
     def __init__(self, name: str, **overrides):
         self.name = name
-        self.env = envs.make(name, **overrides)
+        self.env = envs.make(name, **{"physics": "jax", **overrides})
         self.reset = jax.jit(self.env.reset)
         self.step = jax.jit(self.env.step)
 

@@ -1,21 +1,16 @@
-"""Envs against CPU MuJoCo: the reference nobody here wrote."""
+"""The envs' tasks on MJX's JAX engine: shapes, resets, rewards, registry (tests/test_physics.py checks
+every engine against CPU MuJoCo's ``mj_step``)."""
 
 from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
-import mujoco
 import numpy as np
 import pytest
 
 from olbo_jax import envs
 
 from conftest import compiled_env
-
-
-def _rel_err(x, ref) -> float:
-    x, ref = np.asarray(x, np.float64), np.asarray(ref, np.float64)
-    return float(np.max(np.abs(x - ref)) / max(np.max(np.abs(ref)), 1e-6))
 
 
 def test_reset_step_shapes_and_finite(env_case):
@@ -28,7 +23,7 @@ def test_reset_step_shapes_and_finite(env_case):
     for x in (s.obs, s2.obs, s2.reward):
         assert np.all(np.isfinite(np.asarray(x)))
     assert env.dt == pytest.approx(env.n_frames * env.mj_model.opt.timestep)
-    assert env.backend == "mjx"
+    assert env.backend == env.physics == "jax"
 
 
 def test_reset_is_model_initial_state_plus_small_noise(env_case):
@@ -38,35 +33,6 @@ def test_reset_is_model_initial_state_plus_small_noise(env_case):
     # std of N(0, 1e-3^2) noise, estimated from 64 * nq draws: well within 20 %
     assert abs(dev.std() - env.reset_noise_scale) < 0.2 * env.reset_noise_scale
     assert abs(dev.mean()) < 3 * env.reset_noise_scale / np.sqrt(dev.size)
-
-
-def test_step_matches_cpu_mujoco_along_random_trajectory(env_case):
-    """From MJX's state, n_frames of ``mujoco.mj_step`` land where one MJX env step lands (1e-4 relative)."""
-    env = env_case.env
-    m = env.mj_model
-    d = mujoco.MjData(m)
-    torso = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, "torso")
-    rng = np.random.default_rng(0)
-    state = env_case.reset(jax.random.PRNGKey(2))
-    lo, hi = m.actuator_ctrlrange[:, 0], m.actuator_ctrlrange[:, 1]
-    for _ in range(25):
-        a = rng.uniform(-1, 1, env.action_size).astype(np.float32)
-        d.qpos[:] = np.asarray(state.pipeline_state.qpos)
-        d.qvel[:] = np.asarray(state.pipeline_state.qvel)
-        d.ctrl[:] = lo + (a + 1) / 2 * (hi - lo)
-        for _ in range(env.n_frames):
-            mujoco.mj_step(m, d)
-        mujoco.mj_forward(m, d)
-        vel = np.zeros(6)
-        mujoco.mj_objectVelocity(m, d, mujoco.mjtObj.mjOBJ_BODY, torso, vel, 0)
-        nxt = env_case.step(state, jnp.asarray(a))
-        assert _rel_err(nxt.pipeline_state.qpos, d.qpos) < 1e-4
-        assert _rel_err(nxt.pipeline_state.qvel, d.qvel) < 1e-4
-        # the observation's forward COM velocity is rllab's get_body_comvel("torso")[0]
-        assert abs(float(nxt.obs[env.velocity_index]) - vel[3]) < 1e-4 * max(1.0, abs(vel[3]))
-        ctrl_cost = env.ctrl_cost * float(np.sum(a**2))
-        assert float(nxt.reward) == pytest.approx(vel[3] - ctrl_cost, rel=1e-4, abs=1e-4)
-        state = nxt
 
 
 def test_reward_function_equals_step_reward(env_case):

@@ -1,4 +1,8 @@
-"""Task registry: ``make(name, **overrides)`` returns a brax ``Env`` whose physics is MJX.
+"""Task registry: ``make(name, physics="auto", **overrides)`` returns a brax ``Env`` of a MuJoCo task.
+
+``physics`` picks the engine (:mod:`olbo_jax.envs.physics`): ``jax`` (MJX's JAX implementation), ``warp``
+(MJX's Warp implementation, CUDA GPUs), ``mujoco`` (C MuJoCo on host threads) or ``auto`` (Warp on a
+CUDA GPU with warp-lang, else C MuJoCo).
 
 Every env also has ``reward(obs, action, next_obs)``, ``dt``, ``episode_length`` and ``mj_model``.
 Research code adds tasks with :func:`register`; a constructor takes keyword overrides and returns an env
@@ -7,7 +11,8 @@ with those attributes (a closed-form reward is what model-based training needs).
 
 from __future__ import annotations
 
-from olbo_jax.envs.base import EnvConstructor, MjxEnv, State, body_com_velocity
+from olbo_jax.envs.base import EnvConstructor, MjxEnv, State
+from olbo_jax.envs.physics import ENGINES, Kinematics, PhysicsUnavailable
 from olbo_jax.envs.locomotion import HalfCheetah, NoisyHalfCheetah, Swimmer, load_brax_model
 
 _REGISTRY: dict[str, EnvConstructor] = {
@@ -32,7 +37,8 @@ def names() -> list[str]:
 
 
 def make(name: str, **overrides):
-    """Builds the env ``name`` (``episode_length=1000`` gives the gym-style horizon, for example)."""
+    """Builds the env ``name`` (``episode_length=1000`` gives the gym-style horizon, ``physics="jax"`` MJX's
+    JAX engine, for example); raises :class:`PhysicsUnavailable` for an engine that cannot run here."""
     try:
         constructor = _REGISTRY[name]
     except (KeyError, TypeError):
@@ -41,12 +47,14 @@ def make(name: str, **overrides):
 
 
 __all__ = [
+    "ENGINES",
     "HalfCheetah",
+    "Kinematics",
     "MjxEnv",
     "NoisyHalfCheetah",
+    "PhysicsUnavailable",
     "State",
     "Swimmer",
-    "body_com_velocity",
     "load_brax_model",
     "make",
     "names",

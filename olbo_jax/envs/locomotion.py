@@ -1,6 +1,7 @@
 """The paper's tasks (appendix E.2, Table 1): Swimmer, HalfCheetah and the noisy HalfCheetah of Figure 2.
 
-Models are brax's MJCF files (``brax/envs/assets``), simulated by MJX. Observations follow rllab with the
+Models are brax's MJCF files (``brax/envs/assets``), simulated by the engine of ``physics``
+(:mod:`olbo_jax.envs.physics`). Observations follow rllab with the
 redundant dimensions removed:
 
 * the root's absolute horizontal position(s) are dropped (the task is translation invariant);
@@ -28,9 +29,9 @@ import jax
 import jax.numpy as jnp
 import mujoco
 from etils import epath
-from mujoco import mjx
 
-from olbo_jax.envs.base import MjxEnv, body_com_velocity
+from olbo_jax.envs.base import MjxEnv
+from olbo_jax.envs.physics import Kinematics
 
 
 def load_brax_model(filename: str) -> mujoco.MjModel:
@@ -56,19 +57,15 @@ class _ForwardLocomotion(MjxEnv):
 
     skip_qpos: int
     ctrl_cost: float
-
-    def __init__(self, mj_model: mujoco.MjModel, **kwargs):
-        self._torso = mujoco.mj_name2id(mj_model, mujoco.mjtObj.mjOBJ_BODY, "torso")
-        super().__init__(mj_model, **kwargs)
+    tracked_bodies = ("torso",)
 
     @property
     def velocity_index(self) -> int:
         """Position of the forward COM velocity in the observation."""
         return int(self.mj_model.nq - self.skip_qpos + self.mj_model.nv)
 
-    def _observe(self, d: mjx.Data, key: jax.Array) -> jax.Array:
-        vx = body_com_velocity(self.mjx_model, d, self._torso)[0]
-        return jnp.concatenate([d.qpos[self.skip_qpos :], d.qvel, vx[None]])
+    def _observe(self, kin: Kinematics, key: jax.Array) -> jax.Array:
+        return jnp.concatenate([kin.qpos[self.skip_qpos :], kin.qvel, kin.com_vel[0, :1]])
 
     def reward(self, obs: jax.Array, action: jax.Array, next_obs: jax.Array) -> jax.Array:
         a = jnp.clip(action, -1.0, 1.0)
@@ -107,6 +104,6 @@ class NoisyHalfCheetah(HalfCheetah):
         self.noise_dims = int(noise_dims)
         super().__init__(**kwargs)
 
-    def _observe(self, d: mjx.Data, key: jax.Array) -> jax.Array:
+    def _observe(self, kin: Kinematics, key: jax.Array) -> jax.Array:
         noise = jax.random.normal(key, (self.noise_dims,))
-        return jnp.concatenate([super()._observe(d, key), noise])
+        return jnp.concatenate([super()._observe(kin, key), noise])

@@ -1,0 +1,150 @@
+"""The physics engines side by side, in one process: floor, rollout, stage by phase, compile.
+
+    python -m benchmarks.physics_engines --out DIR                  # one GPU: every engine that runs there
+    python -m benchmarks.physics_engines --small --out DIR          # a CPU-sized smoke
+
+For each engine of :mod:`olbo_jax.envs.physics` that runs on this machine (``jax``, ``warp`` where a
+CUDA device and warp-lang are present, ``mujoco``), on brax's ``half_cheetah.xml``:
+
+* ``floor``: the engine alone, a jitted ``lax.scan`` of 200 env steps of ``vmap(engine.step)`` under a
+  linear tanh policy, at each batch ``--batches`` (160: one HalfCheetah stage's 150 + 10 episodes);
+* ``rollout``: :func:`olbo_jax.rollout.collect_groups` of a stage's 150 exploration and 10 evaluation
+  episodes through the env, against the floor at 160;
+* ``stage``: a paper-preset L1-MB-TRPO stage per phase, HalfCheetah and Swimmer, first (compile + run)
+  and steady; the first's excess over the steady one is the compile time.
+
+Rows go to ``DIR/physics_engines.jsonl`` as they finish (JSON lines, each with its engine and device).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from olbo_jax import envs, rollout
+from olbo_jax.envs import physics
+
+
+def available() -> list[str]:
+    """The engines that run here, the fast ones first."""
+    return (["warp"] if physics.warp_unavailable() is None else []) + ["mujoco", "jax"]
+
+
+def _timed(fn, *args, repeats: int = 3) -> tuple[float, float]:
+    """``(first call's seconds, best of ``repeats`` later calls)``, each waited for."""
+    t0 = time.perf_counter()
+    jax.block_until_ready(fn(*args))
+    first = time.perf_counter() - t0
+    best = float("inf")
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        jax.block_until_ready(fn(*args))
+        best = min(best, time.perf_counter() - t0)
+    return first, best
+
+
+def floor(engine: str, batch: int, steps: int) -> dict:
+    """The engine's own ``vmap(step)`` in a closed-loop scan: what a rollout of ``batch`` episodes costs
+    at least."""
+    env = envs.make("halfcheetah", physics=engine)
+    eng, m = env.engine, env.mj_model
+    weights = jnp.asarray(0.3 * np.random.default_rng(0).standard_normal((m.nq - 1 + m.nv, m.nu)), jnp.float32)
+    qpos = m.qpos0[None] + 0.01 * np.random.default_rng(1).standard_normal((batch, m.nq))
+    state, _ = jax.jit(jax.vmap(eng.reset))(jnp.asarray(qpos, jnp.float32), jnp.zeros((batch, m.nv)))
+
+    def body(s, _):
+        ctrl = jnp.tanh(jnp.concatenate([s.qpos[:, 1:], s.qvel], -1) @ weights)
+        s, kin = jax.vmap(eng.step)(s, ctrl)
+        return s, kin.com_vel[:, 0, 0]
+
+    from olbo_jax.sweep import compiler_options
+
+    run = jax.jit(lambda s: jax.lax.scan(body, s, None, length=steps), compiler_options=compiler_options(env))
+    first, best = _timed(run, state)
+    return dict(kind="floor", engine=engine, batch=batch, steps=steps, first_s=round(first, 2), run_s=round(best, 4),
+                ms_per_env_step=round(1e3 * best / steps, 3), env_steps_per_s=round(batch * steps / best))
+
+
+def rollout_row(engine: str, episodes: tuple[int, int], steps: int) -> dict:
+    """A stage's exploration and evaluation episodes through the env, as :mod:`olbo_jax.stage` runs them."""
+    from olbo_jax.sweep import compiler_options
+
+    env = envs.make("halfcheetah", physics=engine, episode_length=steps)
+
+    def policy(params, obs, key):
+        return jnp.tanh(obs[..., : env.action_size] * params)
+
+    run = jax.jit(lambda p, k: rollout.collect_groups(
+        env, policy, p, (k, jax.random.fold_in(k, 1)), num_episodes=episodes, ou_sigma=(0.3, 0.0)),
+        compiler_options=compiler_options(env))
+    first, best = _timed(run, jnp.float32(0.5), jax.random.PRNGKey(0))
+    n = sum(episodes)
+    return dict(kind="rollout", engine=engine, batch=n, steps=steps, first_s=round(first, 2), run_s=round(best, 4),
+                ms_per_env_step=round(1e3 * best / steps, 3), env_steps_per_s=round(n * steps / best))
+
+
+def stage_row(engine: str, env: str, preset: str, seeds: int = 1, **overrides) -> dict:
+    """First and steady L1-MB-TRPO stage of ``seeds`` vmapped runs, per phase (``time_*`` seconds)."""
+    from olbo_jax import config as cfg
+    from olbo_jax.sweep import Sweep
+
+    config = cfg.make_config(env, "l1-mb-trpo", preset, seeds=tuple(range(seeds)), stages=2, physics=engine, **overrides)
+    sweep = Sweep(config)
+    state = sweep.init()
+    jax.block_until_ready(state)
+    state, _, first = sweep.run_stage(state)
+    state, metrics, steady = sweep.run_stage(state)
+    row = dict(kind="stage", engine=engine, env=env, preset=preset, seeds=seeds,
+               first={k: round(v, 3) for k, v in first.items()}, steady={k: round(v, 3) for k, v in steady.items()},
+               compile_s=round(first["time_stage"] - steady["time_stage"], 2),
+               eval_return=[round(float(x), 2) for x in np.atleast_1d(metrics["eval_return"])])
+    return row
+
+
+def main(argv=None) -> list[dict]:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--out", type=Path, required=True)
+    p.add_argument("--small", action="store_true", help="CPU-sized: small batches and the smoke preset")
+    p.add_argument("--engines", nargs="+", default=None, help="default: every engine that runs here")
+    p.add_argument("--batches", nargs="+", type=int, default=None, help="floor batches (default 160 1024)")
+    p.add_argument("--kinds", nargs="+", default=["floor", "rollout", "stage"])
+    args = p.parse_args(argv)
+    args.out.mkdir(parents=True, exist_ok=True)
+    dev = jax.devices()[0]
+    engines = args.engines or available()
+    batches = args.batches or ([16] if args.small else [160, 1024])
+    steps = 20 if args.small else 200
+    rows = []
+
+    def record(row: dict) -> None:
+        row = {"device": dev.device_kind, "platform": dev.platform, "jax": jax.__version__, **row}
+        rows.append(row)
+        print(json.dumps(row), flush=True)
+        with open(args.out / "physics_engines.jsonl", "a") as f:
+            f.write(json.dumps(row) + "\n")
+
+    jobs = []
+    for engine in engines:
+        if "floor" in args.kinds:
+            jobs += [(floor, engine, b, steps) for b in batches]
+        if "rollout" in args.kinds:
+            jobs.append((rollout_row, engine, (4, 2) if args.small else (150, 10), steps))
+        if "stage" in args.kinds:
+            preset = "smoke" if args.small else "paper"
+            jobs += [(stage_row, engine, "halfcheetah", preset), (stage_row, engine, "swimmer", preset)]
+    for fn, *a in jobs:
+        try:
+            record(fn(*a))
+        except Exception as err:  # one engine or kind failing must not lose the others
+            record(dict(kind=fn.__name__, engine=a[0], args=repr(a[1:]), error=repr(err)[:600]))
+    return rows
+
+
+if __name__ == "__main__":
+    main()

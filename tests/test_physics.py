@@ -1,0 +1,181 @@
+"""The physics engines against C MuJoCo's ``mj_step`` and against each other.
+
+The ``warp`` cases need a CUDA device and warp-lang and skip elsewhere (their outcome on a GPU is in
+benchmarks/RESULTS.md); the ``mujoco`` ones and the engine plumbing run everywhere. ``WarpEngine`` with
+``impl="jax"`` runs the Warp engine's code (one flat batch of worlds, the COM velocity from ``cdof``) on
+MJX's JAX implementation, which is how a CPU checks it.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+import pytest
+
+from olbo_jax import envs, rollout
+from olbo_jax.config import Config, ConfigError, make_config
+from olbo_jax.envs import physics
+
+from helpers import olbo
+
+WARP = physics.warp_unavailable()
+needs_warp = pytest.mark.skipif(WARP is not None, reason=f"MJX's Warp implementation cannot run here: {WARP}")
+ENGINES = ["jax", "mujoco", pytest.param("warp", marks=[needs_warp, pytest.mark.gpu])]
+
+
+def _rel_err(x, ref) -> float:
+    x, ref = np.asarray(x, np.float64), np.asarray(ref, np.float64)
+    return float(np.max(np.abs(x - ref)) / max(np.max(np.abs(ref)), 1e-6))
+
+
+_ENVS: dict = {}
+
+
+def _env(name: str, engine: str):
+    """``(env, jitted reset, jitted step)``, built once per test process."""
+    if (name, engine) not in _ENVS:
+        env = envs.make(name, physics=engine)
+        _ENVS[name, engine] = (env, jax.jit(env.reset), jax.jit(env.step))
+    return _ENVS[name, engine]
+
+
+@pytest.mark.parametrize("engine", ENGINES)
+@pytest.mark.parametrize("name", envs.names())
+def test_step_matches_mj_step_along_random_trajectory(name, engine):
+    """From the engine's state, ``n_frames`` of ``mujoco.mj_step`` land where one env step lands (1e-4
+    relative), and the observed COM velocity and reward are rllab's ``get_body_comvel("torso")[0]``'s."""
+    env, reset, step = _env(name, engine)
+    m = env.mj_model
+    d = mujoco.MjData(m)
+    torso = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, "torso")
+    rng = np.random.default_rng(0)
+    state = reset(jax.random.PRNGKey(2))
+    lo, hi = m.actuator_ctrlrange[:, 0], m.actuator_ctrlrange[:, 1]
+    for _ in range(25):
+        a = rng.uniform(-1, 1, env.action_size).astype(np.float32)
+        d.qpos[:] = np.asarray(state.pipeline_state.qpos)
+        d.qvel[:] = np.asarray(state.pipeline_state.qvel)
+        d.qacc_warmstart[:] = np.asarray(state.pipeline_state.qacc_warmstart)
+        d.ctrl[:] = lo + (a + 1) / 2 * (hi - lo)
+        for _ in range(env.n_frames):
+            mujoco.mj_step(m, d)
+        mujoco.mj_forward(m, d)
+        vel = np.zeros(6)
+        mujoco.mj_objectVelocity(m, d, mujoco.mjtObj.mjOBJ_BODY, torso, vel, 0)
+        nxt = step(state, jnp.asarray(a))
+        assert _rel_err(nxt.pipeline_state.qpos, d.qpos) < 1e-4
+        assert _rel_err(nxt.pipeline_state.qvel, d.qvel) < 1e-4
+        assert abs(float(nxt.obs[env.velocity_index]) - vel[3]) < 1e-4 * max(1.0, abs(vel[3]))
+        assert float(nxt.reward) == pytest.approx(vel[3] - env.ctrl_cost * float(np.sum(a**2)), rel=1e-4, abs=1e-4)
+        state = nxt
+
+
+@pytest.mark.parametrize("engine", ENGINES[1:])
+def test_runs_and_episodes_step_as_one_batch_of_worlds(engine):
+    """``vmap`` over runs of a rollout that ``vmap``s over episodes: every world lands where it lands
+    stepped alone, and the engine ran them as one flat batch (one ``mujoco.batch`` of all 6 worlds)."""
+    env, _, step = _env("halfcheetah", engine)
+
+    def policy(params, obs, key):
+        return jnp.tanh(obs[..., : env.action_size] * params)
+
+    collect = jax.jit(jax.vmap(lambda p, k: rollout.collect(env, policy, p, k, num_episodes=3, episode_length=4)))
+    keys = jax.random.split(jax.random.PRNGKey(0), 2)
+    params = jnp.asarray([0.5, -0.5])
+    batch = collect(params, keys)
+    assert batch.obs.shape == (2, 3, 4, env.observation_size)
+    if engine == "mujoco":
+        assert 6 in env.engine._batches  # the flat batch of 2 runs x 3 episodes
+    # each world stepped alone from the same start, with the same actions
+    starts = jax.vmap(lambda k: jax.vmap(env.reset)(jax.random.split(jax.random.split(k)[0], 3)))(keys)
+    for r in range(2):
+        for e in range(3):
+            s = jax.tree_util.tree_map(lambda x: x[r, e], starts)
+            for t in range(4):
+                s = step(s, batch.action[r, e, t])
+                np.testing.assert_allclose(np.asarray(s.obs), np.asarray(batch.next_obs[r, e, t]), rtol=1e-5, atol=1e-5)
+
+
+def test_flat_engine_code_matches_the_jax_engine_on_mjx():
+    """The Warp engine's own code (flat batch, state kept as qpos/qvel/act/warm start, COM velocity summed
+    from ``cdof``) on MJX's JAX implementation gives the JAX engine's observations."""
+    ref, _, ref_step = _env("swimmer", "jax")
+    flat = physics.WarpEngine(ref.mj_model, n_frames=ref.n_frames, bodies=ref.engine.bodies, impl="jax")
+    qpos = jnp.asarray(ref.mj_model.qpos0 + 0.1 * np.random.default_rng(0).standard_normal((3, ref.mj_model.nq)), jnp.float32)
+    qvel = jnp.asarray(np.random.default_rng(1).standard_normal((3, ref.mj_model.nv)), jnp.float32)
+    ctrl = jnp.asarray(np.random.default_rng(2).uniform(-1, 1, (3, ref.mj_model.nu)), jnp.float32)
+    s_ref, k_ref = jax.vmap(ref.engine.reset)(qpos, qvel)
+    s_flat, k_flat = jax.vmap(flat.reset)(qpos, qvel)
+    np.testing.assert_allclose(np.asarray(k_flat.com_vel), np.asarray(k_ref.com_vel), rtol=1e-5, atol=1e-6)
+    step = jax.jit(jax.vmap(flat.step))
+    s_ref, k_ref = jax.jit(jax.vmap(ref.engine.step))(s_ref, ctrl)
+    s_flat, k_flat = step(s_flat, ctrl)
+    for a, b in zip(k_flat, k_ref):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-5, atol=1e-5)
+
+
+def test_mujoco_engine_agrees_with_the_jax_engine_on_the_same_transitions():
+    """One env step from the same states and actions: C MuJoCo and MJX's JAX implementation agree to the
+    accuracy the JAX engine has against ``mj_step`` (its own test: 1e-4)."""
+    jx, jreset, jstep = _env("halfcheetah", "jax")
+    mj, _, mstep = _env("halfcheetah", "mujoco")
+    state = jreset(jax.random.PRNGKey(3))
+    rng = np.random.default_rng(4)
+    for _ in range(10):
+        a = jnp.asarray(rng.uniform(-1, 1, jx.action_size), jnp.float32)
+        ps = state.pipeline_state
+        zero = jnp.zeros_like
+        mstate = state.replace(pipeline_state=physics.PhysicsState(ps.qpos, ps.qvel, ps.act, zero(ps.qvel), ps.time))
+        nj, nm = jstep(state, a), mstep(mstate, a)
+        assert _rel_err(nm.obs, nj.obs) < 1e-4
+        assert float(nm.reward) == pytest.approx(float(nj.reward), rel=1e-4, abs=1e-4)
+        state = nj
+
+
+def test_contact_bounds_hold_along_random_trajectories():
+    """Warp's buffers are sized by ``contact_bounds``: C MuJoCo never finds more contacts or rows."""
+    m = envs.load_brax_model("half_cheetah.xml")
+    ncon, nefc = physics.contact_bounds(m)
+    assert (ncon, nefc) == (10, 46)  # 5 capsules collide with the plane, 2 contacts of 4 rows each; 6 limits
+    assert physics.contact_bounds(envs.load_brax_model("swimmer.xml")) == (0, 2)  # nothing collides
+    d = mujoco.MjData(m)
+    rng = np.random.default_rng(0)
+    worst = (0, 0)
+    for _ in range(20):
+        mujoco.mj_resetData(m, d)
+        d.qpos[1] = -0.3  # dropped into the floor
+        for _ in range(100):
+            d.ctrl[:] = rng.uniform(-1, 1, m.nu)
+            mujoco.mj_step(m, d)
+            worst = max(worst[0], d.ncon), max(worst[1], d.nefc)
+    assert 0 < worst[0] <= ncon and worst[1] <= nefc
+
+
+def test_auto_resolves_to_an_engine_that_runs_here():
+    assert physics.resolve("auto") == ("warp" if WARP is None else "mujoco")
+    assert physics.resolve("jax") == "jax" and physics.resolve("mujoco") == "mujoco"
+    with pytest.raises(physics.PhysicsUnavailable, match="unknown engine 'bullet'"):
+        physics.resolve("bullet")
+    config = make_config("swimmer", "l1-mb-trpo", "smoke")
+    assert config.physics == physics.resolve("auto")  # config.json names the engine that ran
+    assert make_config("swimmer", "l1-mb-trpo", "smoke", physics="jax").physics == "jax"
+    # a run folder from before the choice existed ran MJX's JAX engine, and resumes on it
+    saved = config.to_json()
+    del saved["physics"]
+    assert Config.from_json(saved).physics == "jax"
+
+
+@pytest.mark.skipif(WARP is None, reason="Warp runs here")
+def test_warp_where_it_cannot_run_is_one_line_and_exit_2(tmp_path):
+    with pytest.raises(ConfigError, match="warp cannot run here"):
+        make_config("swimmer", "l1-mb-trpo", "smoke", physics="warp")
+    for bad in ("warp", "bullet"):
+        out = tmp_path / bad
+        res = olbo("train", "--env", "swimmer", "--preset", "smoke", "--physics", bad, "--out", str(out), timeout=120)
+        assert res.returncode == 2, res.stderr
+        assert len(res.stderr.strip().splitlines()) == 1 and "physics" in res.stderr, res.stderr
+        assert not out.exists()  # nothing written
+    res = olbo("rollout", "--env", "swimmer", "--physics", "warp", timeout=120)
+    assert res.returncode == 2 and len(res.stderr.strip().splitlines()) == 1, res.stderr
