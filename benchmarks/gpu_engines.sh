@@ -34,8 +34,8 @@ while [ $# -gt 0 ]; do
   job=$1; shift
   log "start $job"
   case "$job" in
-    tests) python3 -m pytest -p no:cacheprovider -n 0 -q tests/test_physics.py -rA 2>&1 | tail -40 > "$OUT/pytest.log"
-           tail -5 "$OUT/pytest.log" ;;
+    tests) python3 -m pytest -p no:cacheprovider -n 0 -q --tb=short tests/test_physics.py ${TEST_FLAGS:-} 2>&1 \
+             | grep -v "^Module .* load on device" | tail -c 12000 > "$OUT/pytest.log"; tail -5 "$OUT/pytest.log" ;;
     bench) python3 -m benchmarks.physics_engines --out "$OUT" ${BENCH_FLAGS:-} 2>&1 \
              | grep -v "iterations limit" | tail -c 6000 > "$OUT/bench.log"; tail -c 1500 "$OUT/bench.log" ;;
     learn) for engine in warp jax; do

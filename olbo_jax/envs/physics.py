@@ -293,6 +293,10 @@ class WarpEngine(_FlatEngine):
     def __init__(self, m: mujoco.MjModel, *, n_frames: int, bodies: Sequence[int], impl: str = "warp"):
         super().__init__(m, n_frames=n_frames, bodies=bodies)
         self.impl = impl
+        if impl == "warp":
+            import warp
+
+            warp.config.quiet = True  # no line per kernel module that Warp compiles or loads
         device = jax.local_devices()[0]
         mx = mjx.put_model(m, impl=impl, device=device)
         if impl == "warp":  # no print at every step that uses the solver's last iteration
