@@ -34,10 +34,21 @@ _ENVS: dict = {}
 
 
 def _env(name: str, engine: str):
-    """``(env, jitted reset, jitted step)``, built once per test process."""
+    """``(env, jitted reset, jitted step)``, built once per test process.
+
+    The JAX engine is traced at float32 matmul precision: at a GPU's default (TF32 on an H100) it misses
+    ``mj_step`` by more than 1e-4 (benchmarks/RESULTS.md).
+    """
     if (name, engine) not in _ENVS:
         env = envs.make(name, physics=engine)
-        _ENVS[name, engine] = (env, jax.jit(env.reset), jax.jit(env.step))
+
+        def exact(fn):
+            def run(*args):
+                with jax.default_matmul_precision("float32" if engine == "jax" else None):
+                    return fn(*args)
+            return jax.jit(run)
+
+        _ENVS[name, engine] = (env, exact(env.reset), exact(env.step))
     return _ENVS[name, engine]
 
 
@@ -75,7 +86,8 @@ def test_step_matches_mj_step_along_random_trajectory(name, engine):
 @pytest.mark.parametrize("engine", ENGINES[1:])
 def test_runs_and_episodes_step_as_one_batch_of_worlds(engine):
     """``vmap`` over runs of a rollout that ``vmap``s over episodes: every world lands where it lands
-    stepped alone, and the engine ran them as one flat batch (one ``mujoco.batch`` of all 6 worlds)."""
+    stepped alone (to 1e-4: Warp's reductions round differently in batches of other sizes), and the engine
+    ran them as one flat batch (one ``mujoco.batch`` of all 6 worlds)."""
     env, _, step = _env("halfcheetah", engine)
 
     def policy(params, obs, key):
@@ -95,7 +107,7 @@ def test_runs_and_episodes_step_as_one_batch_of_worlds(engine):
             s = jax.tree_util.tree_map(lambda x: x[r, e], starts)
             for t in range(4):
                 s = step(s, batch.action[r, e, t])
-                np.testing.assert_allclose(np.asarray(s.obs), np.asarray(batch.next_obs[r, e, t]), rtol=1e-5, atol=1e-5)
+                np.testing.assert_allclose(np.asarray(s.obs), np.asarray(batch.next_obs[r, e, t]), rtol=1e-4, atol=1e-4)
 
 
 def test_flat_engine_code_matches_the_jax_engine_on_mjx():

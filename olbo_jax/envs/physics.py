@@ -296,7 +296,8 @@ class WarpEngine(_FlatEngine):
         if impl == "warp":
             import warp
 
-            warp.config.quiet = True  # no line per kernel module that Warp compiles or loads
+            # no line per kernel module that Warp compiles or loads (info level), warnings still shown
+            warp.config.log_level = max(warp.config.log_level, warp.LOG_WARNING)
         device = jax.local_devices()[0]
         mx = mjx.put_model(m, impl=impl, device=device)
         if impl == "warp":  # no print at every step that uses the solver's last iteration
@@ -355,7 +356,11 @@ class MujocoEngine(_FlatEngine):
         from mujoco import batch as mjbatch
 
         if worlds not in self._batches:
-            self._batches[worlds] = mjbatch.Batch(self.mj_model, nsim=worlds, nthread=self.nthread)
+            b = mjbatch.Batch(self.mj_model, nsim=worlds, nthread=self.nthread)
+            # a derived field is copied out only after calls made once it is bound: bind them all first
+            for field in ("qpos", "qvel", "act", "qacc_warmstart", "time", "ctrl", "cvel", "xipos", "subtree_com"):
+                b.bind(field)
+            self._batches[worlds] = b
         return self._batches[worlds]
 
     def _host(self, nstep: int, qpos, qvel, act, warm, time, ctrl):
