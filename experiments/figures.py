@@ -6,11 +6,12 @@
 
 Each job is one ``olbo train`` sweep (the seeds of one method, or part of them where a method's seeds are
 split over jobs, or of the three MB-TRPO baselines, or of Figure 2's two curves, vmapped in one program) in
-its own folder under ``--root``. A call works through the jobs in order, resuming each from its checkpoint, and stops at
-a stage boundary once ``--budget`` seconds have passed, so a figure is built over runs of at most 10
-minutes on the GPU machine. ``report`` writes ``experiments/results/*.png``, the curves as CSV,
-``experiments/RESULTS.md``'s table rows and ``claims.md``: each of the paper's claims (:data:`CLAIMS`) as a
-Welch test of its two curves at the last step both reached.
+its own folder under ``--root``. A call works through the jobs in order, resuming each from its checkpoint,
+and stops at a stage boundary once ``--budget`` seconds have passed, so a figure can be built from calls
+of bounded length. ``report`` writes the plots, the curves as CSV, ``table.md`` and ``claims.md`` (each of
+the paper's claims, :data:`CLAIMS`, as a Welch test of its two curves at the last step both reached) into
+``--results``. The committed runs are laid out as ``experiments/results/<experiment>/<card>-<date>/<job>``
+(docs/experiments/README.md); ``report --root experiments/results`` reads them.
 """
 
 from __future__ import annotations
@@ -44,24 +45,20 @@ FIGURES = {
                                                                  "imagine_horizon": 200})
                     for algo in ("l1-mb-trpo", "olbo")],
     # not a figure of the paper: OLBO's joint step with one CG per block (policy, model) instead of one shared
-    # CG, at model-KL weights 1 (the paper's joint KL) and 100, 2 seeds each (4 runs: what one call fits after
-    # a session's failed starts). With the shared CG the policy gets 0.03 % of each joint step on
-    # HalfCheetah; with block CG, 13 % at 1 and 91 % at 100 (experiments/RESULTS.md, measured on the CPU).
-    # 3 joint stages after the 3 warm-up ones, against figure1's l1-mb-trpo and olbo
-    # With it OLBO beat L1 to 180k (2 seeds a weight, experiments/RESULTS.md); the second job is the claim's
-    # test at Figure 1's size: 5 seeds at W = 1 over the paper's 24 stages (run it with --jobs, over calls);
-    # the third asks the same on Swimmer, where the paper's OLBO did not separate from L1
+    # CG, at model-KL weights 1 (the paper's joint KL) and 100, 2 seeds each, 3 joint stages after the 3
+    # warm-up ones (docs/experiments/olbo-block-cg.md); the second job is the same at Figure 1's size, 5 seeds
+    # at W = 1; the third asks the same on Swimmer
     "olbo-block-cg": [("abl-halfcheetah-olbo-block-cg", "halfcheetah", "olbo", 2, 6,
                        {"olbo_block_cg": True, "olbo_model_kl_weight": (1.0, 100.0)}),
                       ("abl-halfcheetah-olbo-block-cg-5-seeds", "halfcheetah", "olbo", 5, 24, {"olbo_block_cg": True}),
                       ("abl-swimmer-olbo-block-cg", "swimmer", "olbo", 5, 14, {"olbo_block_cg": True})],
     # not a figure of the paper either: L1-MB-TRPO with imagined states unbounded (the paper's, its own
     # control here) and bounded at 10 stds of the data (--imagine-obs-bound); a few imagined trajectories of
-    # some seeds reach 2,000 stds (experiments/RESULTS.md). 3 seeds each, 6 stages
+    # some seeds reach 2,000 stds (docs/experiments/obs-bound.md). 3 seeds each, 6 stages
     "obs-bound": [("abl-halfcheetah-l1-obs-bound", "halfcheetah", "l1-mb-trpo", 3, 6, {"imagine_obs_bound": (0.0, 10.0)})],
     # Figure 2 again with imagined states bounded at 10 stds: unbounded, a few critics are frozen fitted on
     # states 1e6 stds out (TD loss 1e7-1e15), so figure2 does not say whether D^G helps with a sane critic
-    # (experiments/RESULTS.md). The second job keeps D^G's mean term alone (the max term is 98 % of it)
+    # (docs/experiments/dg-bounded.md). The second job keeps D^G's mean term alone (the max term is 98 % of it)
     "dg-bounded": [
         ("abl-noisy-l1-dg-bounded", "noisy-halfcheetah", "l1-mb-trpo", 4, 47,
          {"dg_coef": (0.0, 1e-3), "imagine_obs_bound": (10.0,)}),
@@ -69,11 +66,8 @@ FIGURES = {
          {"dg_coef": (1e-3,), "dg_max_weight": (0.0,), "imagine_obs_bound": (10.0,)}),
     ],
     # OLBO on HalfCheetah over the paper's whole 24 stages (7.2e5 steps; figure1's OLBO job ran 6), with the
-    # paper's shared CG and with one CG per block. Figure 1's 5 seeds in one program take about 1,800 s of
-    # GPU (21 joint stages of 81 s on an H100), more than a session's device time, and a job resumes only
-    # on the machine that holds its checkpoint (43 MB a seed; a call brings back 64 MB), so each method's
-    # seeds are split over programs of 1 and 2 seeds, each of which fits one session (a 3-seed part does not
-    # fit what a session keeps after failed starts; the measured part costs are in experiments/RESULTS.md).
+    # paper's shared CG and with one CG per block. Each method's 5 seeds are split over jobs of 1 and 2 seeds,
+    # each short enough for a GPU call of bounded length (a job resumes only where its checkpoint is);
     # report pools a method's parts into one 5-seed curve: distinct seeds of one config, each an independent
     # draw whichever program or machine ran it
     "olbo-720k": [(f"olbo-720k-halfcheetah{variant}-" + (f"seeds-{seeds[0]}-{seeds[-1]}" if len(seeds) > 1 else f"seed-{seeds[0]}"),
@@ -81,7 +75,7 @@ FIGURES = {
                   for variant, overrides in (("", {}), ("-block-cg", {"olbo_block_cg": True}))
                   for seeds in ((0,), (1, 2), (3, 4))],
 }
-# a figure's run folders are those under --root named with one of its prefixes (jobs of earlier layouts too)
+# a figure's run folders are those under --root named with one of its prefixes (job_dirs)
 PREFIX = {"figure1": ("fig1-",), "figure2": ("fig2-",), "horizon1000": ("h1000-",),
           "olbo-block-cg": ("abl-halfcheetah-olbo-block-cg", "abl-swimmer-olbo-block-cg"),
           "obs-bound": ("abl-halfcheetah-l1-obs-bound",), "dg-bounded": ("abl-noisy-l1-dg-bounded",),
@@ -93,9 +87,15 @@ REFERENCE = {"olbo-block-cg": ("fig1-halfcheetah-mb-trpo", "fig1-halfcheetah-olb
              "dg-bounded": ("fig2-noisy-l1-dg",), "olbo-720k": ("fig1-halfcheetah-mb-trpo", "fig1-halfcheetah-mf-trpo")}
 
 
+def job_dirs(root: Path, prefix: str) -> list[Path]:
+    """The job folders named ``prefix*`` directly under ``root`` (where ``run`` writes them) or at
+    ``root/<experiment>/<card>-<date>/`` (the committed results' layout), sorted by name."""
+    return sorted({*root.glob(f"{prefix}*"), *root.glob(f"*/*/{prefix}*")}, key=lambda d: (d.name, d))
+
+
 def figure_dirs(root: Path, figure: str) -> list[Path]:
     """The run folders under ``root`` named with one of ``figure``'s prefixes (:data:`PREFIX`), sorted."""
-    return sorted({d for p in PREFIX[figure] for d in root.glob(f"{p}*")})
+    return sorted({d for p in PREFIX[figure] for d in job_dirs(root, p)}, key=lambda d: (d.name, d))
 
 
 def run(figure: str, root: Path, budget: float, fraction: float = 1.0, jobs: tuple[str, ...] = ()) -> int:
@@ -165,7 +165,7 @@ def pooled_summaries(run_dirs: list[Path], curves: dict[Path, dict]) -> list[tup
     :func:`job_summaries` row, with that curve as ``{label: curve}``.
 
     Its ``job`` names the parts (``a+b``), its ``wall_s`` is their stage times summed (the device seconds
-    the curve took, in separate programs, perhaps sittings), its ``card`` each part's.
+    the curve took, in separate programs), its ``card`` each part's.
     ``curves``: each folder's own :func:`olbo_jax.plot.curves`.
     """
     from olbo_jax import plot, runlog
@@ -241,7 +241,7 @@ SAC_PREFIX = "sac-seed"
 SAC_LABEL = "brax-sac (halfcheetah)"
 SAC_CURVE = "brax-sac (brax's evaluation)"  # its name in the tables: its returns are not ours (its own evaluation)
 SAC_ENV = "halfcheetah"
-# the episodes of SAC's rows that do not record theirs (those before 2026-12-15 evening): the horizon1000
+# the episodes of SAC's rows that do not record theirs (files written by older versions): the horizon1000
 # jobs', which benchmarks/brax_sac.py's FULL config matches
 SAC_EPISODE_LENGTH = FIGURES["horizon1000"][0][5]["episode_length"]
 # where the horizon1000 comparison is read: return and wall time at these real env steps
@@ -251,7 +251,7 @@ COMPARE_AT = (50_000, 100_000, 200_000)
 def _sac_runs(root: Path) -> list[list[dict]]:
     """The rows of each ``sac-seed*/sac.jsonl`` under ``root`` that has any, one list per seed."""
     runs = []
-    for path in sorted(root.glob(f"{SAC_PREFIX}*/sac.jsonl")):
+    for path in sorted(d / "sac.jsonl" for d in job_dirs(root, SAC_PREFIX) if (d / "sac.jsonl").exists()):
         rows = [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
         if rows:
             runs.append(rows)
@@ -389,8 +389,7 @@ CLAIMS = (
     ("OLBO beats MF-TRPO at equal samples", "olbo", "mf-trpo"),
     ("D^G helps on the noisy env", "l1-mb-trpo dg_coef=0.001", "l1-mb-trpo dg_coef=0"),
     # the dg-bounded ablation: the same claim with imagined states bounded at 10 stds, so D^G's critic is
-    # fitted on states near the data (experiments/RESULTS.md: in sitting 5's unbounded Figure 2 run three of
-    # its eight critics diverged, in sitting 23's one)
+    # fitted on states near the data (docs/experiments/figure2.md: unbounded, some of the critics diverge)
     ("D^G helps, imagined states bounded", "l1-mb-trpo dg_coef=0.001, imagine_obs_bound=10",
      "l1-mb-trpo dg_coef=0, imagine_obs_bound=10"),
     # its second job: D^G's mean term alone (the max term is 98 % of the full D^G), against the same control
@@ -492,8 +491,9 @@ def report(root: Path, results: Path) -> list[dict]:
         by_env: dict[str, list[Path]] = {}
         for d in dirs:
             by_env.setdefault(runlog.read_config(d)["config"]["env"], []).append(d)
-        refs = {root / r: runlog.read_config(root / r)["config"]["env"]
-                for r in REFERENCE.get(figure, ()) if (root / r / "metrics.jsonl").exists()}
+        refs = {d: runlog.read_config(d)["config"]["env"]
+                for r in REFERENCE.get(figure, ()) for d in job_dirs(root, r)
+                if d.name == r and (d / "metrics.jsonl").exists()}
         extra = {k: v for k, v in sac_curve(root).items() if k == SAC_LABEL} if figure == "horizon1000" else {}
         pooled = pooled_summaries(dirs, curves)
         for env, env_dirs in by_env.items():
