@@ -126,6 +126,9 @@ def _build_parser() -> argparse.ArgumentParser:
     train.add_argument("--fused", action="store_true",
                        help="run each stage as one program (no per-phase wall times in the metrics)")
     train.add_argument("--no-progress", action="store_true", help="no progress bar or lines on stderr")
+    train.add_argument("--tensorboard", action="store_true",
+                       help="also write every metric of every run as TensorBoard scalars in DIR/tensorboard/, "
+                       "one folder per seed and hyperparameters (needs the tensorboard extra)")
     train.add_argument("--on-nonfinite", choices=("stop", "mask"), default="stop",
                        help="a NaN or Inf in a run: stop everything (exit 3, default) or mask that run and carry on")
     train.add_argument("--compile-cache", default=None, metavar="DIR|off",
@@ -203,6 +206,13 @@ def compile_cache_dir(option: str | None, environ=os.environ) -> str | None:
 
 
 def _cmd_train(args) -> int:
+    if args.tensorboard:
+        from olbo_jax import tblog
+
+        try:
+            tblog.require()
+        except tblog.MissingExtra as err:
+            raise UsageError(f"olbo train: {err}") from None
     import jax
 
     cache = compile_cache_dir(args.compile_cache)
@@ -227,7 +237,7 @@ def _cmd_train(args) -> int:
     config = cfg.make_config(args.env, args.algo, args.preset, **overrides)
 
     return train.train(config, args.out, resume=args.resume, progress=not args.no_progress, fused=args.fused,
-                       on_nonfinite=args.on_nonfinite)
+                       on_nonfinite=args.on_nonfinite, tensorboard=args.tensorboard)
 
 
 def _cmd_plot(args) -> int:

@@ -187,6 +187,7 @@ def train(
     fused: bool = False,
     on_nonfinite: str = "stop",
     deadline: float | None = None,
+    tensorboard: bool = False,
 ) -> int:
     """Runs (or continues) the sweep of ``config`` in ``out``; returns the exit status.
 
@@ -200,12 +201,20 @@ def train(
     With ``config.eval_with_collect`` a run that reaches its last stage with no stop requested (a signal
     or the ``deadline``) evaluates the final policy and rewrites ``final_eval.jsonl``; a ``resume`` of a
     finished run does only that.
+
+    ``tensorboard``: also write every row as TensorBoard scalars under ``out/tensorboard/`` as it trains
+    (:mod:`olbo_jax.tblog`; raises :class:`olbo_jax.tblog.MissingExtra` before anything is written when
+    tensorboardX is not installed).
     """
     from olbo_jax.checkpoint import Checkpointer
     from olbo_jax.sweep import Sweep
 
     if on_nonfinite not in ("stop", "mask"):
         raise ValueError(f"on_nonfinite must be 'stop' or 'mask', got {on_nonfinite!r}")
+    if tensorboard:
+        from olbo_jax import tblog
+
+        tblog.require()
     out = Path(out)
     process_index, process_count = jax.process_index(), jax.process_count()
     if process_count > 1:  # jax.distributed: each process trains and writes its own share of the runs
@@ -235,14 +244,14 @@ def train(
         try:
             return _loop(config, out, sweep, Checkpointer(out / runlog.CHECKPOINT_DIR, keep=config.keep_checkpoints),
                          resume=resume, progress=progress, fused=fused, on_nonfinite=on_nonfinite, stop=stop,
-                         deadline=deadline)
+                         deadline=deadline, tensorboard=tensorboard)
         except OSError as err:
             print(f"olbo: write error in {out}: {err.strerror or err}; the files keep their last whole state",
                   file=sys.stderr)
             return EXIT_WRITE
 
 
-def _loop(config, out, sweep, ckpt, *, resume, progress, fused, on_nonfinite, stop, deadline) -> int:
+def _loop(config, out, sweep, ckpt, *, resume, progress, fused, on_nonfinite, stop, deadline, tensorboard) -> int:
     state, done = None, 0
     if resume:
         restored = ckpt.restore_latest(sweep.abstract_state())
@@ -253,8 +262,10 @@ def _loop(config, out, sweep, ckpt, *, resume, progress, fused, on_nonfinite, st
         state = sweep.init()
     metrics_path = out / runlog.METRICS_FILE
     runlog.truncate_metrics(metrics_path, keep_stages_below=done)
-    failed = _failed_runs(runlog.read_metrics(metrics_path))
+    kept = runlog.read_metrics(metrics_path)
+    failed = _failed_runs(kept)
     writer = runlog.MetricsWriter(metrics_path)
+    live = _live_writer(out, sweep, kept) if tensorboard else None
     bar = _Progress(config.stages, done, progress)
     saved = done
     try:
@@ -276,6 +287,8 @@ def _loop(config, out, sweep, ckpt, *, resume, progress, fused, on_nonfinite, st
                 if row["run"] in failed:
                     row["failed"] = True
             writer.write(rows)
+            if live is not None:
+                live.write(rows)
             last = stage + 1 == config.stages
             if (stage + 1) % config.checkpoint_every == 0 or last or stop.requested:
                 ckpt.save(stage + 1, state)
@@ -294,8 +307,17 @@ def _loop(config, out, sweep, ckpt, *, resume, progress, fused, on_nonfinite, st
     finally:
         bar.close()
         writer.close()
+        if live is not None:
+            live.close()
         ckpt.close()
     return EXIT_OK
+
+
+def _live_writer(out: Path, sweep, kept: list[dict[str, Any]]):
+    """The TensorBoard mirror of ``metrics.jsonl``; on a resume it purges events after the ``kept`` rows."""
+    from olbo_jax import tblog
+
+    return tblog.Writer(out, sweep.runs, resume_after=max((r["env_steps"] for r in kept), default=None))
 
 
 def _write_final_eval(path: Path, sweep, state, stages: int, failed: set[int], *, fused: bool) -> None:
