@@ -300,7 +300,7 @@ def bound_obs(normaliser: Normaliser, obs: jax.Array, bound: jax.Array | float) 
     ``bound`` 0 (static or traced) leaves it as is.
 
     An imagined trajectory that leaves the data can blow up: a ReLU network grows with its input, so each
-    step feeds the next a larger state (experiments/RESULTS.md measured 2,000 standard deviations). The
+    step feeds the next a larger state (docs/experiments/obs-bound.md). The
     bound keeps such a trajectory at the edge of the data instead. The paper does not bound its states.
     """
     if _is_static_zero(bound):

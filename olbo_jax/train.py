@@ -49,8 +49,7 @@ def versions() -> dict[str, str]:
 
 def host() -> dict[str, Any]:
     """The machine a run's process ran on: XLA compiles for the host CPU's instruction set, so a CPU run
-    repeats bit for bit only on the same kind of CPU (seen: the same seed's first stage differed between
-    two CPU machines, experiments/RESULTS.md), and a CPU time compares only on the same model."""
+    repeats bit for bit only on the same kind of CPU, and a CPU time compares only on the same model."""
     cpu = platform.processor()
     try:
         with open("/proc/cpuinfo") as f:
