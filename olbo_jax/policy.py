@@ -246,8 +246,8 @@ def baseline_fit(features: jax.Array, returns: jax.Array, reg_coeff: float = 1e-
     while the solution is not finite. rllab solved in float64; in float32 we first scale each column of
     ``X`` to unit norm (``X D``, Jacobi preconditioning: ``t^3`` and ``1`` differ by orders of magnitude)
     and solve ``(D X^T X D + reg D^2) c' = D X^T y``, ``c = D c'``, the same solution, with the Gram
-    products at full float32 precision (no TF32 on GPUs). On a 2-core CPU this takes 0.7 ms for a
-    ``[4000, 22]`` batch, against 280 ms for ``jnp.linalg.lstsq`` (an SVD) on the augmented system.
+    products at full float32 precision (no TF32 on GPUs): far cheaper than ``jnp.linalg.lstsq`` (an SVD) on
+    the augmented system (benchmarks/RESULTS.md, Precision).
     """
     x = features.reshape(-1, features.shape[-1])
     y = returns.reshape(-1)

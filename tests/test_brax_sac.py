@@ -38,7 +38,7 @@ def test_num_evals_sets_the_evaluation_points(capsys):
     with pytest.raises(SystemExit) as e:
         brax_sac.main(["--out", "unused", "--small", "--num-evals", "1"])
     assert e.value.code == 2 and "--num-evals must be at least 2" in capsys.readouterr().err
-    # the GPU sitting's 11 evaluations put one within 10 % of each step the horizon1000 comparison reads
+    # 11 evaluations (the GPU runs') put one within 10 % of each step the horizon1000 comparison reads
     points = brax_sac.eval_points(dict(brax_sac.FULL, num_evals=11))
     assert len(points) == 11
     for target in (50_000, 100_000, 200_000):
