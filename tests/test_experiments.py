@@ -361,3 +361,14 @@ def _pool(root):
         for s in figures.job_summaries(d):
             figures.pool_curve(pool, s, plot.curves([d]))
     return pool
+
+
+def test_report_reads_jobs_flat_or_by_experiment_and_card_but_not_replications(tmp_path):
+    """A job folder directly under --root (where ``run`` writes it) and one at <experiment>/<card>-<date>/
+    (the committed layout) are both the figure's; a replication one level deeper is not pooled."""
+    _fake_run(tmp_path, "fig1-swimmer-mb-trpo", "swimmer", "mb-trpo", model_loss=("l1",))
+    _fake_run(tmp_path / "figure1-swimmer" / "cpu-2026-01-01", "fig1-swimmer-mf-trpo", "swimmer", "mf-trpo")
+    _fake_run(tmp_path / "figure1-swimmer" / "replications" / "cpu-2026-01-02", "fig1-swimmer-mf-trpo", "swimmer", "mf-trpo")
+    dirs = figures.figure_dirs(tmp_path, "figure1")
+    assert [d.relative_to(tmp_path).as_posix() for d in dirs] == [
+        "fig1-swimmer-mb-trpo", "figure1-swimmer/cpu-2026-01-01/fig1-swimmer-mf-trpo"]
