@@ -72,8 +72,8 @@ def _unpmap_plain(tree):
 # Brax's evaluator is one jit whose (donated) eval state starts uncommitted and mesh-free, from a jitted
 # reset, then takes the placement of the params it is run with. Brax slices the params out of pmap's
 # outputs (sac._unpmap), and under current JAX those slices are committed and keep pmap's mesh axis in
-# their type: the eval program compiled again at the 2nd and 3rd evaluation (seen here: three 26 s
-# compiles on CPU, all counted in wall_s). Plain uncommitted params make one compile serve every eval.
+# their type: the eval program compiled again at the 2nd and 3rd evaluation (each compile counted
+# in wall_s). Plain uncommitted params make one compile serve every eval.
 sac._unpmap = _unpmap_plain
 
 FULL = dict(
@@ -95,8 +95,7 @@ FULL = dict(
     hidden_layer_sizes=(256, 256),
 )
 
-# about a minute on a 2-core CPU, nearly all of it compiling MJX inside brax's programs (reset, eval unroll,
-# training epoch); min_replay_size 0 leaves the prefill scan empty, which saves compiling MJX once more
+# a CPU-sized run, nearly all of it compiling MJX inside brax's programs (reset, eval unroll, training epoch); min_replay_size 0 leaves the prefill scan empty, which saves compiling MJX once more
 SMALL = dict(
     FULL,
     num_timesteps=512,
@@ -167,7 +166,7 @@ def run(out: Path, cfg: dict, seed: int, concurrent: int = 1, stop_after: int | 
     """Trains, appending one row per evaluation to ``out/sac.jsonl`` as it comes; returns the rows.
 
     ``stop_after``: end right after the first evaluation at or past that many env steps. Brax's SAC does not
-    resume from a checkpoint, so a run that must fit a time limit (a GPU call's 600 s) stops at the last
+    resume from a checkpoint, so a run that must fit a time limit stops at the last
     evaluation it is wanted for, instead of training on to the limit and dying mid-epoch. Brax offers no
     stop hook; its ``progress_fn`` is called on the host between epochs, so an exception raised there ends
     the loop with every row already written.
@@ -216,7 +215,7 @@ def main(argv=None) -> list[dict]:
     p.add_argument("--num-timesteps", type=int, default=None, help=f"env steps (default {FULL['num_timesteps']})")
     p.add_argument("--num-evals", type=int, default=None, metavar="N",
                    help=f"evaluations, the first at step 0 (default {FULL['num_evals']}); each is a 1000-step unroll, "
-                        "on a GPU about as long as a tenth of training, so fewer leave more of a call to training")
+                        "on a GPU about as long as a tenth of training, so fewer leave more of a time-limited run to training")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--concurrent", type=int, default=1, metavar="N",
                    help="how many processes share the device, this one included (recorded in each row, for reading wall_s)")

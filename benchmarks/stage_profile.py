@@ -97,7 +97,7 @@ def timing_overrides(algo: str) -> dict:
 def profile_overrides(algo: str) -> dict:
     """Config overrides of a profiled stage, on top of :func:`timing_overrides`: OLBO's joint phase with 4
     of its 80 rounds (40 of its 800 TRPO steps). A whole joint phase is some tens of millions of kernels,
-    more than CUPTI's activity buffers hold (it drops events) and more than a call has time to trace and
+    more than CUPTI's activity buffers hold (it drops events) and more than a time-limited run can trace and
     read back; its rounds are all alike, so 4 of them show where a round's time goes."""
     return {"olbo_trpo_iters_per_stage": 40} if algo == "olbo" else {}
 

@@ -1,6 +1,6 @@
 """The throughput suite: every figure against a baseline measured in the same process.
 
-    python -m benchmarks.throughput --out DIR            # the GPU run (about 9 minutes on one H100)
+    python -m benchmarks.throughput --out DIR            # the GPU run
     python -m benchmarks.throughput --small --out DIR    # a CPU-sized smoke of every section
 
 Sections, in priority order (each is skipped, and says so, when the time budget ``--budget`` would not
@@ -160,7 +160,7 @@ def main(argv=None) -> list[dict]:
             need += (60 + (100 if stage_profile.profile_overrides(algo) else 0)) if prof else 0
             plan.append((name, need, lambda: [stage_timing(env, algo, seeds, preset, prof, **extra)]))
 
-    # stage timings first: sections 2-4 have earlier GPU rows in RESULTS.md, these do not; the sweep
+    # stage timings first (what a time limit should keep when it cuts the suite short); the sweep
     # rows right after the one-seed row they are compared with
     stage_section("halfcheetah", "l1-mb-trpo", 1, 80)
     # the evaluation in the collection scan (Config.eval_with_collect), against the 160-episode floor

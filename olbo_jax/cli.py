@@ -72,11 +72,12 @@ def _add_config_options(parser: argparse.ArgumentParser) -> None:
     from olbo_jax import config as cfg
     from olbo_jax.envs import physics
 
-    paper, smoke = cfg.Config(), cfg.preset_values("smoke", "halfcheetah")
+    paper = cfg.Config()
+    others = {name: cfg.preset_values(name, "halfcheetah") for name in ("quick", "smoke")}
     paper_eps = cfg.preset_values("paper", "swimmer")["episodes_per_stage"]
     group = parser.add_argument_group(
         "config overrides",
-        "Every field of the config. Defaults are the paper preset's (appendix E); the smoke preset's follow. "
+        "Every field of the config. Defaults are the paper preset's (appendix E); the quick and smoke presets' follow. "
         f"Sweepable hyperparameters ({', '.join(n.replace('_', '-') for n in cfg.SWEEPABLE)}) take several "
         "values: every combination trains with every seed, in one compiled program.",
     )
@@ -87,9 +88,10 @@ def _add_config_options(parser: argparse.ArgumentParser) -> None:
         shown = " ".join(map(str, default)) if isinstance(default, tuple) else default
         if f.name == "episodes_per_stage":
             shown = f"{default} (halfcheetah), {paper_eps} (swimmer)"
-        if f.name in smoke:
-            value = smoke[f.name]
-            shown = f"{shown}; smoke: {' '.join(map(str, value)) if isinstance(value, tuple) else value}"
+        for name, values in others.items():
+            if f.name in values:
+                value = values[f.name]
+                shown = f"{shown}; {name}: {' '.join(map(str, value)) if isinstance(value, tuple) else value}"
         kwargs: dict = {"default": None, "dest": f.name, "help": f"default: {shown}"}
         if f.name == "physics":
             kwargs.update(type=str, metavar="{" + ",".join(physics.ENGINES) + "}", help=_PHYSICS_HELP)
@@ -127,9 +129,10 @@ def _build_parser() -> argparse.ArgumentParser:
     )
     train.add_argument("--env", default="halfcheetah", help=f"one of {', '.join(envs.names())} (default: halfcheetah)")
     train.add_argument("--algo", default="l1-mb-trpo", help=f"one of {', '.join(cfg.ALGOS)} (default: l1-mb-trpo)")
-    train.add_argument("--preset", default="paper", help=f"one of {', '.join(cfg.PRESETS)} (default: paper)")
+    train.add_argument("--preset", default="paper", help=f"one of {', '.join(cfg.PRESETS)} (default: paper; quick: a CPU "
+                       "run that learns in about two minutes; smoke: tiny sizes, for tests)")
     train.add_argument("--seeds", type=_integer, nargs="+", default=[0], metavar="S", help="default: 0")
-    train.add_argument("--stages", type=_positive_int, default=None, metavar="N", help="default: 20; smoke: 2")
+    train.add_argument("--stages", type=_positive_int, default=None, metavar="N", help="default: 20; quick: 12; smoke: 2")
     train.add_argument("--out", required=True, type=Path, metavar="DIR", help="the run folder")
     train.add_argument("--resume", action="store_true", help="continue the run in --out from its latest checkpoint")
     train.add_argument("--fused", action="store_true",
@@ -209,7 +212,7 @@ def _cmd_rollout(args) -> int:
 def compile_cache_dir(option: str | None, environ=os.environ) -> str | None:
     """The persistent compilation cache ``olbo train`` uses: ``--compile-cache``, else JAX's own
     ``JAX_COMPILATION_CACHE_DIR``, else ``$XDG_CACHE_HOME/olbo-jax/xla`` (``~/.cache`` by default); ``off``:
-    none. On an H100 it takes a rerun's first HalfCheetah stage from 81 s to 30 s (benchmarks/RESULTS.md).
+    none. A rerun of the same shapes then skips most compiling (benchmarks/RESULTS.md, Compile time).
     """
     if option is not None:
         return None if option == "off" else option

@@ -26,7 +26,7 @@ from flax import struct
 from olbo_jax.dynamics import NORMS
 
 ALGOS = ("l1-mb-trpo", "l2-mb-trpo", "mse-mb-trpo", "mf-trpo", "olbo", "mb-trpo")
-PRESETS = ("paper", "smoke")
+PRESETS = ("paper", "quick", "smoke")
 # model-loss norm of each model-based algorithm (section 5: the three baselines differ only here);
 # ``mb-trpo`` takes its norms from ``Config.model_loss``, several of them in one program
 MODEL_NORM = {"l1-mb-trpo": "l1", "l2-mb-trpo": "l2", "mse-mb-trpo": "mse", "olbo": "l1"}
@@ -129,14 +129,14 @@ class Config:
     dg_critic_lr: tuple[float, ...] = (1e-3,)  # Adam, DDPG's critic rate
     dg_tau: tuple[float, ...] = (1e-5,)  # target soft update: DDPG's 1e-3, 100 times slower (section 5)
     # w of the model loss's D^G = kappa eps_1 + w kappa^2 delta eps_max: 1 is eq. (4.8); 0 leaves the mean
-    # term alone, an ablation (the max term is 98 % of D^G on noisy-halfcheetah, experiments/RESULTS.md)
+    # term alone, an ablation (docs/experiments/dg-bounded.md)
     dg_max_weight: tuple[float, ...] = (1.0,)
     # w of OLBO's joint trust region KL(pi_old || pi) + w KL(M_old || M) <= max_kl (augmented.trpo_objectives):
     # 1 is the KL of pi~ itself (the paper); with olbo_block_cg a larger w moves the model less per step and
-    # leaves the policy more of it (experiments/RESULTS.md); with the shared CG it starves the policy further
+    # leaves the policy more of it (docs/experiments/olbo-block-cg.md); with the shared CG it starves the policy further
     olbo_model_kl_weight: tuple[float, ...] = (1.0,)
     # imagined states clipped to the model's obs mean +- this many stds (dynamics.bound_obs); 0 is the
-    # paper's: unbounded, where a few trajectories of a seed can reach 2,000 stds (experiments/RESULTS.md)
+    # paper's: unbounded, where a few trajectories can diverge (docs/experiments/obs-bound.md)
     imagine_obs_bound: tuple[float, ...] = (0.0,)
 
     # host loop
@@ -290,12 +290,35 @@ _SMOKE = dict(
 )
 
 
+# a CPU-sized run that visibly learns in about two minutes on 2 cores (the README's first command): the
+# paper's algorithm and stage at a tenth of its sizes, episodes of 100 steps
+_QUICK = dict(
+    stages=12,
+    episodes_per_stage=10,
+    episode_length=100,
+    eval_episodes=5,
+    ensemble_size=3,
+    model_hidden=(64, 64),
+    model_batch_size=128,
+    model_epochs_first_stage=20.0,
+    trpo_iters_per_stage=20,
+    trpo_batch_size=2000,
+    imagine_horizon=100,
+    warmup_stages=3,
+    olbo_model_steps=10,
+    olbo_trpo_steps=5,
+    olbo_trpo_iters_per_stage=20,
+)
+
+
 def preset_values(preset: str, env: str) -> dict[str, Any]:
     """The field values a preset sets for ``env`` (fields it does not name keep the defaults above)."""
     if preset == "paper":
         return {"episodes_per_stage": _PAPER_EPISODES.get(env, 150)}
     if preset == "smoke":
         return dict(_SMOKE)
+    if preset == "quick":
+        return dict(_QUICK)
     raise ConfigError(f"unknown preset {preset!r}; known presets: {', '.join(PRESETS)}")
 
 

@@ -115,8 +115,9 @@ def plot_runs(dirs: Sequence[Path], *, output: Path | None = None, metric: str =
     if drawn == 0:
         plt.close(fig)
         raise RunDirError(f"no {metric} values in {', '.join(map(str, dirs))}")
-    ax.set_xlabel("real env steps")
-    ax.set_ylabel(metric.replace("_", " "))
+    ax.set_xlabel("real env steps (exploration episodes collected)")
+    ax.set_ylabel(metric.replace("_", " ") + (" (undiscounted, per episode)" if metric.endswith("return") else ""))
+    ax.set_title(f"{metric.replace('_', ' ')}: mean and std over seeds")
     ax.grid(alpha=0.3)
     if drawn > 3:  # a long legend inside the axes hides curves (dg-bounded's five did): put it below them
         ax.legend(fontsize=8, loc="upper left", bbox_to_anchor=(0.0, -0.14))

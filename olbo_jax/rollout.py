@@ -114,8 +114,8 @@ def collect_groups(
     """Groups of episodes in one scan: group ``g`` is ``collect(..., keys[g], num_episodes=num_episodes[g],
     ou_sigma=ou_sigma[g])``, the same draws, so the same episodes (up to the rounding of a larger batch).
 
-    One scan of ``sum(num_episodes)`` episodes costs on a GPU about what a scan of one group does (the
-    physics is latency-bound), so the stage's exploration and evaluation episodes share one
+    On a GPU one scan of ``sum(num_episodes)`` episodes costs about what a scan of one group does (the
+    physics is latency-bound, benchmarks/RESULTS.md), so the stage's exploration and evaluation episodes share one
     (``Config.eval_with_collect``). Each group's policy is called on its own ``[N_g, obs_dim]`` slice with
     its own key, so a stochastic ``policy_fn`` draws what it draws alone.
 

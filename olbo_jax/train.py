@@ -303,6 +303,8 @@ def _loop(config, out, sweep, ckpt, *, resume, progress, fused, on_nonfinite, st
                   file=sys.stderr, flush=True)
         elif config.eval_with_collect:
             _write_final_eval(out / runlog.FINAL_EVAL_FILE, sweep, state, config.stages, failed, fused=fused)
+        if progress:
+            print(summary(out, runlog.read_metrics(metrics_path)), file=sys.stderr, flush=True)
     finally:
         bar.close()
         writer.close()
@@ -310,6 +312,24 @@ def _loop(config, out, sweep, ckpt, *, resume, progress, fused, on_nonfinite, st
             live.close()
         ckpt.close()
     return EXIT_OK
+
+
+def summary(out: Path, rows: list[dict[str, Any]]) -> str:
+    """The line a finished run ends with: the eval return of its first and last stage (mean and std over
+    the runs that did not fail), the real steps, and the command that plots it."""
+    rows = [r for r in rows if not r.get("failed")]
+    if not rows:
+        return f"olbo: done; every run failed (metrics in {out / runlog.METRICS_FILE})"
+    first, last = min(r["stage"] for r in rows), max(r["stage"] for r in rows)
+
+    def at(stage):
+        values = np.array([r["eval_return"] for r in rows if r["stage"] == stage])
+        return f"{values.mean():.1f} +- {values.std():.1f}", next(r["env_steps"] for r in rows if r["stage"] == stage)
+
+    (start, s0), (end, s1) = at(first), at(last)
+    n = len({r["run"] for r in rows})
+    return (f"olbo: done: eval return {end} at {s1:,} real env steps, from {start} at {s0:,} ({n} run"
+            f"{'s' if n > 1 else ''}); metrics in {out / runlog.METRICS_FILE}; plot: olbo plot {out}")
 
 
 def _live_writer(out: Path, sweep, kept: list[dict[str, Any]]):

@@ -1,7 +1,7 @@
 """Shared fixtures: each env is built and its reset/step compiled once per test session.
 
 Every compiled program also goes to a persistent compilation cache shared with the subprocesses the CLI
-tests start, so a stage compiled once (about a minute on a 2-core CPU) is reused by every test of it.
+tests start, so a stage compiled once is reused by every test of it.
 """
 
 from __future__ import annotations
@@ -20,8 +20,7 @@ jax.config.update("jax_compilation_cache_dir", _CACHE_DIR)
 
 from olbo_jax import envs
 
-# The files that take longest go first (seconds of a cold 2-worker run on the 2-core CPU, 2026-12-18: 392,
-# 304, 286, 184, 79, 67; the other eleven 3-59 each). With --no-loadscope-reorder (pyproject) xdist's
+# The files that take longest go first. With --no-loadscope-reorder (pyproject) xdist's
 # --dist loadfile hands whole files to the workers in this order, so the small files fill in at the end and
 # the two workers finish together (longest first). Its default order, most tests first, put the
 # one-test files test_distributed and test_brax_sac last, and one worker ran them while the other idled.
@@ -35,8 +34,8 @@ def pytest_collection_modifyitems(config, items):
 
 
 class CompiledEnv:
-    """An env on MJX's JAX engine with jitted single-env ``reset`` and ``step`` (~10 s each to compile on
-    a CPU): tests/test_envs.py checks that engine; tests/test_physics.py the others."""
+    """An env on MJX's JAX engine with jitted single-env ``reset`` and ``step``, compiled once per process
+    (tests/test_envs.py checks that engine; tests/test_physics.py the others)."""
 
     def __init__(self, name: str, **overrides):
         self.name = name

@@ -216,3 +216,16 @@ def test_eval_with_collect_writes_the_final_eval_and_its_curve_starts_at_zero(tm
     proc = olbo(*args)
     assert proc.returncode == 0, proc.stderr
     assert metrics(out) == rows and json.loads((out / "final_eval.jsonl").read_text()) == final
+
+
+def test_a_finished_run_ends_with_its_first_and_last_return(tmp_path):
+    """The last line of a run names the eval return it started and ended at, over the runs that did not
+    fail, and how to plot it."""
+    from olbo_jax import train
+
+    rows = [{"run": r, "seed": r, "stage": s, "env_steps": 1000 * (s + 1), "eval_return": float(10 * s + r)}
+            for s in range(3) for r in range(2)]
+    rows.append({"run": 2, "seed": 2, "stage": 0, "env_steps": 1000, "eval_return": float("nan"), "failed": True})
+    line = train.summary(tmp_path, rows)
+    assert "eval return 20.5 +- 0.5 at 3,000 real env steps, from 0.5 +- 0.5 at 1,000 (2 runs)" in line
+    assert f"olbo plot {tmp_path}" in line
