@@ -34,14 +34,15 @@ MB_LOSSES = ("l1", "l2", "mse")
 FIGURES = {
     "figure1": [job for env, stages in (("halfcheetah", 24), ("swimmer", 14)) for job in (
         (f"fig1-{env}-mb-trpo", env, "mb-trpo", 5, stages, {"model_loss": MB_LOSSES}),
-        (f"fig1-{env}-olbo", env, "olbo", 5, stages, {}),
+        (f"fig1-{env}-olbo", env, "olbo", 5, stages, {"olbo_block_cg": False}),
         (f"fig1-{env}-mf-trpo", env, "mf-trpo", 5, stages, {}),
     )],
     "figure2": [("fig2-noisy-l1-dg", "noisy-halfcheetah", "l1-mb-trpo", 4, 47, {"dg_coef": (0.0, 1e-3)})],
     # 25 episodes of 1000 steps a stage (the paper's HalfCheetah stage is 30k steps), so that the stages end
     # at 50k, 100k and 200k steps, where the comparison with Brax SAC is read; 8 stages reach 200k
     "horizon1000": [(f"h1000-{algo}", "halfcheetah", algo, 4, 8, {"episode_length": 1000, "episodes_per_stage": 25,
-                                                                 "imagine_horizon": 200})
+                                                                 "imagine_horizon": 200,
+                                                                 **({"olbo_block_cg": False} if algo == "olbo" else {})})
                     for algo in ("l1-mb-trpo", "olbo")],
     # not a figure of the paper: OLBO's joint step with one CG per block (policy, model) instead of one shared
     # CG, at model-KL weights 1 (the paper's joint KL) and 100, 2 seeds each (4 runs: what one call fits after
@@ -78,7 +79,7 @@ FIGURES = {
     # draw whichever program or machine ran it
     "olbo-720k": [(f"olbo-720k-halfcheetah{variant}-" + (f"seeds-{seeds[0]}-{seeds[-1]}" if len(seeds) > 1 else f"seed-{seeds[0]}"),
                    "halfcheetah", "olbo", seeds, 24, overrides)
-                  for variant, overrides in (("", {}), ("-block-cg", {"olbo_block_cg": True}))
+                  for variant, overrides in (("", {"olbo_block_cg": False}), ("-block-cg", {"olbo_block_cg": True}))
                   for seeds in ((0,), (1, 2), (3, 4))],
 }
 # a figure's run folders are those under --root named with one of its prefixes (jobs of earlier layouts too)

@@ -59,6 +59,13 @@ def _boolean(text: str) -> bool:
 
 # fields with their own options (or none) in ``olbo train``
 _EXPLICIT = ("env", "algo", "preset", "seeds", "stages")
+# what a field's help says before its default, where the name alone does not (the measured reason: config.py)
+_HELP = {
+    "olbo_block_cg": "olbo's joint TRPO step solves its natural gradient by one CG per block (policy, model); "
+                     "false: by one shared CG over pi~ = (pi, M) (rllab's TRPO on the augmented policy), which "
+                     "gives the model 99.97 %% of each step and reverses the paper's claim: at HalfCheetah's 720k "
+                     "steps OLBO ends at 160 +- 114 against L1-MB-TRPO's 555 +- 124, with block CG at 746 +- 57. ",
+}
 
 
 def _add_config_options(parser: argparse.ArgumentParser) -> None:
@@ -83,7 +90,7 @@ def _add_config_options(parser: argparse.ArgumentParser) -> None:
         if f.name in smoke:
             value = smoke[f.name]
             shown = f"{shown}; smoke: {' '.join(map(str, value)) if isinstance(value, tuple) else value}"
-        kwargs: dict = {"default": None, "dest": f.name, "help": f"default: {shown}"}
+        kwargs: dict = {"default": None, "dest": f.name, "help": f"{_HELP.get(f.name, '')}default: {shown}"}
         if f.name in cfg.SWEEPABLE:
             kwargs.update(type=_number, nargs="+", metavar="X")
         elif f.name == "model_loss":

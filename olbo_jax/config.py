@@ -98,10 +98,13 @@ class Config:
     olbo_trpo_steps: int = 10  # TRPO steps on pi~ = (pi, M) per round
     olbo_trpo_iters_per_stage: int = 800  # TRPO steps of a joint stage in all (80 rounds)
     olbo_policy_kl: bool = False  # also enforce d_KL(pi, pi_k) <= kl_radius, eq. (4.3) (the paper drops it)
-    # the joint step's natural gradient by one CG per block, the policy's and the model's (trpo.py); off:
-    # one CG over pi~ (rllab's TRPO on the augmented policy), whose 10 iterations leave the policy hardly more
-    # than a scaled gradient beside the 1.3M-parameter model (experiments/RESULTS.md)
-    olbo_block_cg: bool = False
+    # the joint step's natural gradient by one CG per block, the policy's and the model's (trpo.py), the
+    # default since issue #75: with it OLBO ends HalfCheetah's 720k steps at 746 +- 57 against L1-MB-TRPO's
+    # 555 +- 124, the paper's claim (p = 0.034). false: one shared CG over pi~ (rllab's TRPO on the augmented
+    # policy), whose 10 iterations fit the 1.3M-parameter model's curvature and give the model 99.97 % of
+    # each step: OLBO then ends at 160 +- 114, the claim reversed (p = 0.002; experiments/RESULTS.md). A
+    # config.json without the field ran before #75 with the shared CG (Config.from_json)
+    olbo_block_cg: bool = True
     model_std_init: float = 0.1  # initial std of pi~'s model noise, in normalised-delta units
 
     # the critic of the discrepancy bound D^G (eq. (4.8), E.3); off while every dg_coef is 0
@@ -145,8 +148,18 @@ class Config:
 
     @classmethod
     def from_json(cls, data: dict[str, Any]) -> "Config":
+        """The config a run folder's ``config.json`` was made with, as it ran.
+
+        ``olbo_block_cg``: an OLBO run saved before the field existed used the shared CG; for any other
+        algorithm the field selects nothing, so the current default stands (a resume does not refuse a
+        baseline over it).
+        """
         known = {f.name: f for f in dataclasses.fields(cls)}
         kwargs = {k: (tuple(v) if isinstance(v, list) else v) for k, v in data.items() if k in known}
+        if kwargs.get("algo") == "olbo":
+            kwargs.setdefault("olbo_block_cg", False)
+        else:
+            kwargs.pop("olbo_block_cg", None)
         return cls(**kwargs)
 
     @property

@@ -66,19 +66,28 @@ def curves(
     return out
 
 
+# switches a label names against a fixed value, not the default: OLBO's curves with the shared CG (the default
+# until issue #75; a config.json without the field) stay "olbo", and one CG per block reads "olbo-block-cg"
+# whatever the default, so the curves reported before and after keep their names
+_SWITCH_REFERENCE = {"olbo_block_cg": False}
+
+
 def _shown_settings(config: dict, sweepable: Sequence[str]) -> tuple[list[str], list[str]]:
     """What a curve's label names besides algorithm and env: ``(switches, hyperparameters)``.
 
     The switches are the boolean fields of :class:`olbo_jax.config.Config` turned away from their default
-    (``olbo_block_cg``); the hyperparameters are those swept in the run (several values) or set to one value
-    other than the default. So runs of two folders that differ in a fixed setting (``--imagine-obs-bound 10``
+    (``olbo_block_cg``: away from :data:`_SWITCH_REFERENCE`'s value, on OLBO's runs only); the hyperparameters
+    are those swept in the run (several values) or set to one value other than the default. So runs of two folders that differ in a fixed setting (``--imagine-obs-bound 10``
     or ``--olbo-block-cg`` in one) are two curves, not one averaged over both.
     """
     from olbo_jax.config import Config
 
     default = Config()
-    switches = [f.name for f in dataclasses.fields(Config)
-                if isinstance(f.default, bool) and config.get(f.name, f.default) != f.default]
+    reference = {f.name: _SWITCH_REFERENCE.get(f.name, f.default) for f in dataclasses.fields(Config)
+                 if isinstance(f.default, bool)}
+    if config.get("algo") != "olbo":  # the joint step is OLBO's alone
+        del reference["olbo_block_cg"]
+    switches = [name for name, ref in reference.items() if config.get(name, ref) != ref]
     hparams = [n for n in sweepable if n in config and (
         len(config[n]) > 1 or tuple(config[n]) != tuple(getattr(default, n, config[n])))]
     return switches, hparams

@@ -84,6 +84,8 @@ def test_every_job_of_every_figure_is_a_valid_paper_config(tmp_path, monkeypatch
     assert five.olbo_block_cg and five.olbo_model_kl_weight == (1.0,) and five.sweep_size == 5
     swimmer = configs["abl-swimmer-olbo-block-cg"]
     assert swimmer.env == "swimmer" and swimmer.olbo_block_cg and swimmer.sweep_size == 5
+    # the jobs that ran before block CG became the default (#75) keep the shared CG they ran with
+    assert not any(configs[n].olbo_block_cg for n in ("fig1-halfcheetah-olbo", "fig1-swimmer-olbo", "h1000-olbo"))
     # olbo-720k: each method's Figure 1 seeds split over three jobs of the paper's 24 stages, none in two
     parts = {name: configs[name] for name, *_ in figures.FIGURES["olbo-720k"]}
     assert sorted((c.olbo_block_cg, c.seeds) for c in parts.values()) == [
@@ -123,6 +125,8 @@ def _fake_run(root, name, env, algo, returns=(0.0, 1.0), preset="smoke", step=80
     from olbo_jax import config as cfg
 
     score = returns if callable(returns) else lambda k, r: returns[k]
+    if algo == "olbo":  # as the reported OLBO runs (figures.py's jobs): the shared CG unless told
+        overrides.setdefault("olbo_block_cg", False)
     config = cfg.make_config(env, algo, preset, seeds=seeds, **overrides)
     d = root / name
     d.mkdir(parents=True)

@@ -153,6 +153,22 @@ def test_paper_and_smoke_sizes_of_olbo():
     assert cfg.make_config("halfcheetah", "l1-mb-trpo", dg_coef=(0.0, 1e-3)).uses_discrepancy
 
 
+def test_olbo_defaults_to_block_cg_and_a_saved_config_keeps_the_cg_it_ran_with():
+    """One CG per block is the default (issue #75); a config.json from before the field ran the shared CG and
+    loads so; a baseline's saved value selects nothing and gives way to the default (resume compares them).
+    Curves keep their names: "olbo-block-cg" where a run used one CG per block, whatever the default."""
+    from olbo_jax import plot
+
+    saved = cfg.make_config("swimmer", "olbo", "smoke").to_json()
+    before = {k: v for k, v in saved.items() if k != "olbo_block_cg"}
+    assert saved["olbo_block_cg"] is True and cfg.Config.from_json(saved).olbo_block_cg
+    assert not cfg.Config.from_json(before).olbo_block_cg
+    assert not cfg.Config.from_json({**saved, "olbo_block_cg": False}).olbo_block_cg
+    baseline = cfg.make_config("swimmer", "l1-mb-trpo", "smoke")
+    assert cfg.Config.from_json({**baseline.to_json(), "olbo_block_cg": False}) == baseline
+    assert [plot._shown_settings(c, [])[0] for c in (saved, before, baseline.to_json())] == [["olbo_block_cg"], [], []]
+
+
 def _perturbed(params, key):
     leaves, tree = jax.tree_util.tree_flatten(params)
     keys = jax.random.split(key, len(leaves))
