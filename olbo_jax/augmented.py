@@ -13,7 +13,8 @@ the model's normalised-delta space (:func:`olbo_jax.dynamics.log_prob`):
 
     s' = s + delta_mean + delta_std * (z_k(s, clip(a)) + exp(log_std) * eps),   eps ~ N(0, I)
 
-with ``z_k`` the network output of ensemble member ``k``. The member is part of the augmented action:
+with ``z_k`` the network output of ensemble member ``k`` (on a batch, each transition's own member alone:
+:func:`olbo_jax.dynamics.member_apply`). The member is part of the augmented action:
 ``a~ = (a, k, s')`` with ``k`` drawn uniformly (a fresh draw per step, or one per trajectory, as
 ``imagine_member``) independently of the parameters, so
 
@@ -107,8 +108,8 @@ def model_dist(
     """
     lead = member.shape
     o, a, k = _flatten(obs, len(lead)), _flatten(action, len(lead)), member.reshape(-1)
-    z = dynamics.ensemble_apply(model, dynamics.normalise_inputs(normaliser, o, jnp.clip(a, -ACTION_BOUND, ACTION_BOUND)))
-    mean = z[k, jnp.arange(k.shape[0])].reshape(obs.shape)
+    x = dynamics.normalise_inputs(normaliser, o, jnp.clip(a, -ACTION_BOUND, ACTION_BOUND))
+    mean = dynamics.member_apply(model, x, k).reshape(obs.shape)  # the sampled member's alone
     return mean, jnp.broadcast_to(log_std, mean.shape)
 
 
@@ -125,11 +126,8 @@ def model_log_prob(
 
     Shapes as :func:`model_dist`, ``next_obs [..., obs_dim]``.
     """
-    lead = member.shape
-    o, a, s1 = (_flatten(x, len(lead)) for x in (obs, action, next_obs))
-    k = member.reshape(-1)
-    every = dynamics.log_prob(model, normaliser, o, jnp.clip(a, -ACTION_BOUND, ACTION_BOUND), s1, log_std)  # [E, B]
-    return every[k, jnp.arange(k.shape[0])].reshape(lead)
+    z, _ = model_dist(model, normaliser, log_std, obs, action, member)
+    return dynamics.gaussian_log_prob(normaliser, obs + dynamics.denormalise_delta(normaliser, z), next_obs, log_std)
 
 
 def log_prob(
@@ -164,10 +162,21 @@ def kl_parts(
 
     The sum is ``KL(pi~_old || pi~)`` averaged over the batch (module docstring, the chain rule).
     """
-    m0, s0 = pol.policy_dist(params_old.policy, obs_norm, obs)
-    m1, s1 = pol.policy_dist(params.policy, obs_norm, obs)
-    z0, l0 = model_dist(params_old.model, model_normaliser, params_old.model_log_std, obs, action, member)
-    z1, l1 = model_dist(params.model, model_normaliser, params.model_log_std, obs, action, member)
+    old = _dists(params_old, obs_norm, model_normaliser, obs, action, member)
+    return _kl_from(old, params, obs_norm, model_normaliser, obs, action, member)
+
+
+def _dists(params, obs_norm, model_normaliser, obs, action, member):
+    """``((policy mean, log_std), (model mean, log_std))`` of ``pi~`` on a batch."""
+    return (pol.policy_dist(params.policy, obs_norm, obs),
+            model_dist(params.model, model_normaliser, params.model_log_std, obs, action, member))
+
+
+def _kl_from(old, params, obs_norm, model_normaliser, obs, action, member):
+    """:func:`kl_parts` from ``old = _dists(params_old, ...)``: a TRPO step computes them once, not in every
+    Fisher product and line-search candidate."""
+    (m0, s0), (z0, l0) = old
+    (m1, s1), (z1, l1) = _dists(params, obs_norm, model_normaliser, obs, action, member)
     return jnp.mean(pol.kl(m0, s0, m1, s1)), jnp.mean(pol.kl(z0, l0, z1, l1))
 
 
@@ -213,12 +222,14 @@ def trpo_objectives(
     params_old = jax.lax.stop_gradient(params_old)
     args = (obs_norm, model_normaliser, batch.obs, batch.action, batch.next_obs, member)
     logp_old = log_prob(params_old, *args)
+    kl_args = (obs_norm, model_normaliser, batch.obs, batch.action, member)
+    old = _dists(params_old, *kl_args)
 
     def surrogate_fn(p):
         return jnp.mean(jnp.exp(log_prob(p, *args) - logp_old) * advantages)
 
     def kl_fn(p):
-        policy_kl, model_kl = kl_parts(params_old, p, obs_norm, model_normaliser, batch.obs, batch.action, member)
+        policy_kl, model_kl = _kl_from(old, p, *kl_args)
         total = policy_kl + model_kl_weight * model_kl
         if policy_ref is None:
             return total
@@ -226,6 +237,33 @@ def trpo_objectives(
         return total + jnp.where(inside, 0.0, jnp.inf)
 
     return surrogate_fn, kl_fn
+
+
+def trpo_step(
+    optimizer,
+    trpo_state,
+    params: AugmentedParams,
+    obs_norm: pol.ObsNormalizer,
+    model_normaliser: dynamics.Normaliser,
+    batch: Transition,
+    member: jax.Array,
+    advantages: jax.Array,
+    *,
+    hparams,
+    **objectives,
+):
+    """One step of ``optimizer`` (an :func:`olbo_jax.trpo.trpo`) on ``pi~``, :func:`trpo_objectives`' surrogate
+    and KL (``objectives``: its keyword arguments), ``-> (new params, trpo_state, TRPOInfo)``.
+
+    The step is taken on :func:`blocks` ``(policy, (model, std))``, which flatten to ``pi~``'s leaves in the
+    same order: with one shared CG it is the step on ``pi~`` itself, with ``block_cg`` each block gets its own.
+    """
+    surrogate_fn, kl_fn = trpo_objectives(params, obs_norm, model_normaliser, batch, member, advantages, **objectives)
+    new, trpo_state, info = optimizer.update(
+        trpo_state, blocks(params), hparams=hparams,
+        surrogate_fn=lambda b: surrogate_fn(from_blocks(b)), kl_fn=lambda b: kl_fn(from_blocks(b)),
+    )
+    return from_blocks(new), trpo_state, info
 
 
 def imagine(

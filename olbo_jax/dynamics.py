@@ -245,6 +245,48 @@ def ensemble_apply(params: Params, x: jax.Array) -> jax.Array:
     return jax.vmap(_mlp, in_axes=(0, in_axis))(params, x)
 
 
+MEMBER_TILE = 128  # rows per tile of member_apply's grouped forward
+
+
+def member_apply(params: Params, x: jax.Array, member: jax.Array, *, tile: int = MEMBER_TILE) -> jax.Array:
+    """Each row's own member's output, ``ensemble_apply(params, x)[member[b], b]`` ``[B, out]``, for about
+    ``1 / E`` of its arithmetic.
+
+    The rows are sorted by member and cut into tiles of ``tile`` rows. A tile holds one member's rows or a
+    few members' (the members are contiguous once sorted), so there are at most ``ceil(B / tile) + E - 1``
+    (tile, member) pairs, a static count; each pair runs its member's network on its tile, the other
+    members' rows are masked to 0, and a tile's pairs are summed (one non-zero term per row: exact). Each
+    row meets the same member's weights as in :func:`ensemble_apply`, so the two agree up to the float
+    rounding of the matmuls' shapes. Where the pairs are no fewer rows than ``E x B`` (a small batch, as an
+    imagined step's 20 rows), every member runs and each row's is selected.
+
+    Args:
+      params: leaves ``[E, ...]``; x: ``[B, in]``; member: ``[B]`` int in ``[0, E)``; tile: static.
+    """
+    ensemble = jax.tree_util.tree_leaves(params)[0].shape[0]
+    rows = x.shape[0]
+    n_tiles = -(-rows // tile)
+    pairs = n_tiles + ensemble - 1
+    if pairs * tile >= ensemble * rows:
+        return ensemble_apply(params, x)[member, jnp.arange(rows)]
+    order = jnp.argsort(member, stable=True)
+    pad = n_tiles * tile - rows  # padding rows join the last member: the order stays sorted
+    sorted_member = jnp.concatenate([member[order], jnp.full((pad,), ensemble - 1, member.dtype)])
+    sorted_x = jnp.concatenate([x[order], jnp.zeros((pad, x.shape[1]), x.dtype)]).reshape(n_tiles, tile, -1)
+    tiles = sorted_member.reshape(n_tiles, tile)
+    first, count = tiles[:, 0], tiles[:, -1] - tiles[:, 0] + 1  # a tile's first member, how many it holds
+    start = jnp.cumsum(count) - count  # its first pair
+    pair = jnp.arange(pairs)
+    pair_tile = jnp.searchsorted(start, pair, side="right") - 1
+    used = pair < start[-1] + count[-1]
+    pair_member = jnp.where(used, first[pair_tile] + pair - start[pair_tile], 0)
+    out = jax.vmap(_mlp)(jax.tree_util.tree_map(lambda p: p[pair_member], params), sorted_x[pair_tile])  # [P, tile, out]
+    mine = used[:, None] & (tiles[pair_tile] == pair_member[:, None])
+    out = jax.ops.segment_sum(jnp.where(mine[..., None], out, 0.0), pair_tile, n_tiles, indices_are_sorted=True)
+    unsort = jnp.zeros_like(order).at[order].set(jnp.arange(rows, dtype=order.dtype))
+    return out.reshape(n_tiles * tile, -1)[unsort]
+
+
 # ----------------------------------------------------------------------------------------------------------
 # Normaliser
 # ----------------------------------------------------------------------------------------------------------
@@ -341,7 +383,11 @@ def log_prob(
     Returns:
       ``[E, B]``.
     """
-    mean = predict(params, normaliser, obs, action)
+    return gaussian_log_prob(normaliser, predict(params, normaliser, obs, action), next_obs, log_std)
+
+
+def gaussian_log_prob(normaliser: Normaliser, mean: jax.Array, next_obs: jax.Array, log_std: jax.Array) -> jax.Array:
+    """:func:`log_prob` of ``next_obs`` about the next-state means ``mean`` ``[..., obs_dim]`` -> ``[...]``."""
     eps = (next_obs - mean) / (normaliser.delta_std * jnp.exp(log_std))
     log_std = jnp.broadcast_to(log_std, mean.shape)
     per_dim = -0.5 * jnp.square(eps) - log_std - jnp.log(normaliser.delta_std) - 0.5 * jnp.log(2.0 * jnp.pi)

@@ -450,18 +450,11 @@ def _joint_iteration(s: _Setup, hp: HParams, policy_ref: pol.PolicyParams, state
         horizon=s.config.imagine_horizon, member_mode=s.config.imagine_member, obs_bound=hp.imagine_obs_bound,
     )
     features, adv, returns = _advantages(state, batch, hp)
-    surrogate_fn, kl_fn = augmented.trpo_objectives(
-        params, state.obs_norm, normaliser, batch, member, adv,
-        policy_ref=policy_ref if s.config.olbo_policy_kl else None, delta=hp.kl_radius,
+    new, trpo_state, info = augmented.trpo_step(
+        s.joint_optimizer, state.trpo_state, params, state.obs_norm, normaliser, batch, member, adv,
+        hparams=_trpo_hparams(hp), policy_ref=policy_ref if s.config.olbo_policy_kl else None, delta=hp.kl_radius,
         model_kl_weight=hp.olbo_model_kl_weight,
     )
-    # the blocks (policy, (model, std)) flatten to pi~'s leaves in the same order, so with one shared CG the
-    # step is the one on pi~ itself; with olbo_block_cg each block gets its own CG
-    new, trpo_state, info = s.joint_optimizer.update(
-        state.trpo_state, augmented.blocks(params), hparams=_trpo_hparams(hp),
-        surrogate_fn=lambda b: surrogate_fn(augmented.from_blocks(b)), kl_fn=lambda b: kl_fn(augmented.from_blocks(b)),
-    )
-    new = augmented.from_blocks(new)
     policy_kl, model_kl = augmented.kl_parts(params, new, state.obs_norm, normaliser, batch.obs, batch.action, member)
     state = state.replace(
         policy=new.policy, model=state.model.replace(params=new.model), model_log_std=new.model_log_std,

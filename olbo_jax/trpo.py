@@ -24,13 +24,16 @@ and backtrack ratio are traced (:class:`TRPOHParams`), so a sweep over them is a
 Block CG (``trpo(block_cg=True)``): ``params`` a tuple (or NamedTuple) of blocks whose KL terms are
 independent, so that ``F`` is block-diagonal (OLBO's ``KL(pi) + KL(M)``: the model's KL does not depend on
 the policy's parameters), and step 2 solves ``(F_ii + damping I) x_i = g_i`` for each block by its own
-``cg_iters`` CG steps; steps 3 and 4 are unchanged, on the joint ``D``. Exact CG would give the same ``x``;
+``cg_iters`` CG steps, ``F_ii`` the Hessian of ``D`` in block ``i`` alone (so the policy's CG runs none of the
+model's passes); steps 3 and 4 are unchanged, on the joint ``D``. Exact CG would give the same ``x``;
 truncated, one shared CG fits its Krylov polynomial (the same for every block) to the block of largest
 curvature, and a block of small curvature gets hardly more than a scaled gradient.
 
 Conjugate gradient: ``jax.scipy.sparse.linalg.cg`` works on pytrees and under ``jit`` and ``vmap`` in
 jax 0.10 (a ``while_loop`` that stops at ``maxiter`` or ``|r|^2 <= atol^2``), so we use it with
-``maxiter=cg_iters`` and rllab's residual tolerance ``r.r < 1e-10`` (``atol = 1e-5``).
+``maxiter=cg_iters`` and rllab's residual tolerance ``r.r < 1e-10`` (``atol = 1e-5``). Its products ``F v``
+share one forward and backward pass of ``D`` at ``theta`` (:func:`fisher_operator`, ``jax.linearize``): each
+is the tangent pass alone, the same arithmetic as a fresh forward-over-reverse product.
 
 GAE (Schulman et al. 2016) is here too, on ``[..., T]`` arrays.
 """
@@ -146,8 +149,15 @@ def fisher_vector_product(kl_fn: ScalarFn, params: PyTree, v: PyTree, damping: f
 
     At the old parameters ``H`` is the Fisher matrix of the policy, averaged over the batch's states.
     """
-    hv = jax.jvp(jax.grad(kl_fn), (params,), (v,))[1]
-    return jax.tree_util.tree_map(lambda h, x: h + damping * x, hv, v)
+    return fisher_operator(kl_fn, params, damping)(v)
+
+
+def fisher_operator(kl_fn: ScalarFn, params: PyTree, damping: float | jax.Array = 0.0) -> Callable[[PyTree], PyTree]:
+    """``v -> (H + damping I) v``, :func:`fisher_vector_product` with ``kl_fn``'s forward and backward pass at
+    ``params`` run once (``jax.linearize`` of ``grad``): each product is then the tangent pass alone, the same
+    operations on the same values as a fresh ``jvp``, so CG's ``cg_iters`` products share one primal pass."""
+    hvp = jax.linearize(jax.grad(kl_fn), params)[1]
+    return lambda v: jax.tree_util.tree_map(lambda h, x: h + damping * x, hvp(v), v)
 
 
 def natural_gradient(
@@ -166,19 +176,27 @@ def natural_gradient(
     ``params``. With ``block_cg`` (``params`` a tuple or NamedTuple of blocks, ``F`` block-diagonal over
     them), each block is solved by its own CG on its diagonal block of ``F`` (module docstring).
     """
+    return _natural_gradient(surrogate_fn, kl_fn, params, damping, cg_iters, residual_tol, block_cg)[:2]
+
+
+def _natural_gradient(surrogate_fn, kl_fn, params, damping, cg_iters, residual_tol, block_cg):
+    """:func:`natural_gradient`'s ``(x, g)`` and ``v -> (F + damping I) v``, the operator its CG solved with.
+
+    Block CG: block ``i``'s operator is the Hessian of ``kl_fn`` in block ``i`` alone, the others held at
+    ``params`` (the product with a tangent that is ``v`` in block ``i`` and 0 elsewhere, restricted to block
+    ``i``, without the zero tangents' passes: the policy's block no longer runs the model's). ``F`` being
+    block-diagonal, the joint operator is the blocks' side by side.
+    """
     g = jax.grad(surrogate_fn)(params)
     solve = lambda matvec, b: cg(matvec, b, tol=0.0, atol=residual_tol**0.5, maxiter=cg_iters)[0]  # noqa: E731
     if not block_cg:
-        return solve(lambda v: fisher_vector_product(kl_fn, params, v, damping), g), g
+        fisher = fisher_operator(kl_fn, params, damping)
+        return solve(fisher, g), g, fisher
     if not isinstance(params, tuple):
         raise TypeError(f"block_cg needs params as a tuple or NamedTuple of blocks, got {type(params).__name__}")
-    zeros = jax.tree_util.tree_map(jnp.zeros_like, params)
-
-    def block_matvec(i):
-        # (F + damping I) restricted to block i: the product with a tangent that is v in block i, 0 elsewhere
-        return lambda v: fisher_vector_product(kl_fn, params, _with_block(zeros, i, v), damping)[i]
-
-    return _with_blocks(params, [solve(block_matvec(i), g[i]) for i in range(len(params))]), g
+    ops = [fisher_operator(lambda b, i=i: kl_fn(_with_block(params, i, b)), params[i], damping) for i in range(len(params))]
+    x = _with_blocks(params, [solve(op, g[i]) for i, op in enumerate(ops)])
+    return x, g, lambda v: _with_blocks(params, [op(v[i]) for i, op in enumerate(ops)])
 
 
 def _with_blocks(like: tuple, blocks: list) -> tuple:
@@ -259,11 +277,8 @@ def _tree_vdot(a: PyTree, b: PyTree) -> jax.Array:
 
 def _trpo_update(state, params, surrogate_fn, kl_fn, hparams, cg_iters, max_backtracks, residual_tol, block_cg=False):
     surrogate_before = surrogate_fn(params)
-    x, g = natural_gradient(
-        surrogate_fn, kl_fn, params, damping=hparams.damping, cg_iters=cg_iters, residual_tol=residual_tol,
-        block_cg=block_cg,
-    )
-    shs = _tree_vdot(x, fisher_vector_product(kl_fn, params, x, hparams.damping))
+    x, g, fisher = _natural_gradient(surrogate_fn, kl_fn, params, hparams.damping, cg_iters, residual_tol, block_cg)
+    shs = _tree_vdot(x, fisher(x))
     step_size = jnp.sqrt(2.0 * hparams.max_kl / (shs + 1e-8))
     step_size = jnp.where(jnp.isfinite(step_size), step_size, 1.0)  # rllab's fallback
     full_step = jax.tree_util.tree_map(lambda v: step_size * v, x)

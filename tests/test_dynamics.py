@@ -104,6 +104,25 @@ def test_vmapped_forward_equals_per_member_loop_and_members_differ():
         assert not np.allclose(fused[0], fused[e])
 
 
+@pytest.mark.parametrize("rows, draw", [(300, "uniform"), (300, "one member"), (256, "last member"), (9, "uniform")])
+def test_each_row_s_own_member_is_the_ensemble_s_output_selected(rows, draw):
+    """member_apply runs each row's member alone (sorted rows, tiles of 32 here) and equals every member's
+    output, then each row's; 9 rows take the all-members path itself (fewer rows than the tiles)."""
+    config = DynamicsConfig(obs_size=OBS, action_size=ACT, ensemble_size=4, hidden=(16, 8))
+    params = _init_params(config, jax.random.PRNGKey(0))
+    x = jax.random.normal(jax.random.PRNGKey(1), (rows, OBS + ACT))
+    member = {"uniform": jax.random.randint(jax.random.PRNGKey(2), (rows,), 0, 4),
+              "one member": jnp.ones((rows,), jnp.int32), "last member": jnp.full((rows,), 3, jnp.int32)}[draw]
+    apply = jax.jit(functools.partial(dynamics.member_apply, tile=32))
+    selected = _apply(params, x)[member, jnp.arange(rows)]
+    np.testing.assert_allclose(apply(params, x, member), selected, rtol=1e-6, atol=1e-6)
+    cotangent = jax.random.normal(jax.random.PRNGKey(3), selected.shape)  # and the gradient of the parameters
+    grads = [jax.grad(lambda p, f=f: jnp.sum(f(p) * cotangent))(params)
+             for f in (lambda p: apply(p, x, member), lambda p: _apply(p, x)[member, jnp.arange(rows)])]
+    for a, b in zip(*map(jax.tree_util.tree_leaves, grads)):
+        np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-5)
+
+
 def test_config_rejects_bad_settings():
     with pytest.raises(ValueError, match="norm"):
         DynamicsConfig(obs_size=1, action_size=1, norm="huber")

@@ -6,8 +6,11 @@ Gaussians, a Monte-Carlo estimate of the augmented KL, and numbers worked out by
 
 from __future__ import annotations
 
+import functools
 import math
 import re
+import sys
+from pathlib import Path
 
 import jax
 import jax.numpy as jnp
@@ -25,6 +28,12 @@ from olbo_jax import trpo as trpo_lib
 from olbo_jax.rollout import Transition
 
 from helpers import metrics, olbo, smoke_args
+
+ROOT = Path(__file__).resolve().parents[1]
+if str(ROOT) not in sys.path:  # `benchmarks` is a top-level folder, not part of the installed package
+    sys.path.insert(0, str(ROOT))
+
+from benchmarks import joint_step  # noqa: E402
 
 OBS, ACT, E = 2, 2, 2
 
@@ -278,6 +287,31 @@ def test_block_cg_steps_the_augmented_policy_inside_the_joint_radius():
     assert float(policy_kl) > 1e-5 and float(model_kl) > 1e-5
     np.testing.assert_allclose(float(policy_kl + model_kl), float(info.kl_after), rtol=1e-4)
     assert float(info.kl_after) <= 0.01 * (1 + 1e-5)
+
+
+@pytest.mark.parametrize("block_cg", [True, False])
+def test_the_optimised_joint_step_takes_the_step_the_one_before_it_took(block_cg):
+    """Issue #75 made the joint step cheaper, not different: each transition's own member alone
+    (dynamics.member_apply), pi~_old's distributions once, one primal pass for all of a CG's Fisher products,
+    the policy's CG without the model's passes. On a fixed batch at float32 it takes the step of the
+    computation before it (benchmarks/joint_step.reference_step, every member then the sampled one's) to
+    float rounding: each parameter within 1e-5 of the step's size (and a few float32 ulps of its value), with
+    the same line-search candidate."""
+    case = joint_step.make_case(jax.random.PRNGKey(3), hidden=(16, 16), trajectories=4, horizon=50)
+    params, batch = case[0], case[3]
+    assert batch.reward.size == 200  # (2 tiles + 4) x 128 rows < 5 x 200: member_apply's grouped forward
+    ref, ref_info = jax.jit(functools.partial(joint_step.reference_step, block_cg=block_cg))(*case)
+    new, info = jax.jit(functools.partial(joint_step.optimised_step, block_cg=block_cg))(*case)
+    step = _tree_dist(ref, params)
+    assert bool(ref_info.accepted) and step > 1e-4
+    for a, b in zip(jax.tree_util.tree_leaves(new), jax.tree_util.tree_leaves(ref)):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-6, atol=1e-5 * step)
+    assert bool(info.accepted) and int(info.num_backtracks) == int(ref_info.num_backtracks)
+    for a, b, name in zip(info, ref_info, trpo_lib.TRPOInfo._fields):
+        # the surrogate is a mean of exp(log pi~ - log pi~_old), log-densities of ~100 (17 dims of std 3e-4):
+        # float32 leaves it ~1e-5 relative, and the reference evaluated alone differs from itself by 1e-6
+        rtol = 1e-4 if name.startswith("surrogate") else 1e-5
+        np.testing.assert_allclose(np.asarray(a, np.float64), np.asarray(b, np.float64), rtol=rtol, atol=1e-9, err_msg=name)
 
 
 def test_a_joint_stage_with_block_cg_runs_and_holds_the_radius():

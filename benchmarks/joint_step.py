@@ -1,0 +1,164 @@
+"""OLBO's joint TRPO step (issue #75): the optimised step against the one it replaced, on one batch.
+
+    python -m benchmarks.joint_step              # HalfCheetah's sizes (E.4): 5 x (23 -> 500 -> 500 -> 17), 4000 samples
+    python -m benchmarks.joint_step --small      # a CPU smoke run: hidden 64, 1000 samples
+
+One synthetic case (an untrained policy and ensemble, identity normalisers, a batch of ``pi~``'s own
+rollouts of ``--horizon`` steps from ``N(0, I)`` starts, advantages from a quadratic reward), then, in one
+process, for each CG variant (``block``: one CG per block, the default; ``shared``: one CG over ``pi~``):
+
+- ``reference``: the joint step as it was before #75 (:func:`reference_step`): every Fisher product a fresh
+  ``jvp`` of ``grad`` over the whole of ``pi~``, so the policy's CG ran the model's passes too, and every
+  KL evaluation recomputed ``pi~_old``'s distributions;
+- ``optimised``: :func:`olbo_jax.augmented.trpo_step`, what the stage runs.
+
+Each is jitted, compiled outside the timing, called ``--repeats`` times; the median ms per step is printed
+as one JSON line per (variant, implementation), with the device, the shapes, XLA's FLOP count of the
+compiled step (its while loops counted once: the CG body's FLOPs are not multiplied by its iterations) and
+the largest difference from the reference's new parameters. :func:`reference_step` is also the reference of
+``tests/test_olbo.py``'s comparison.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import jax
+import jax.numpy as jnp
+from jax.scipy.sparse.linalg import cg
+
+from benchmarks.timing import median_time
+from olbo_jax import augmented as aug
+from olbo_jax import dynamics
+from olbo_jax import policy as pol
+from olbo_jax import trpo as T
+
+
+def make_case(key, *, obs=17, act=6, ensemble=5, hidden=(500, 500), trajectories=20, horizon=200):
+    """``(params, obs_norm, normaliser, batch [N, T, ...], member [N, T], advantages [N, T])``."""
+    k_pi, k_model, k_start, k_imagine = jax.random.split(key, 4)
+    policy = pol.policy_init(k_pi, obs, act, pol.GaussianMLPPolicy(hidden=(32, 32)))
+    dyn = dynamics.DynamicsConfig(obs_size=obs, action_size=act, ensemble_size=ensemble, hidden=tuple(hidden))
+    params = aug.AugmentedParams(policy, dynamics.init_params(dyn, k_model), aug.model_log_std_init(obs))
+    obs_norm = pol.normalizer_init(obs)
+    # small deltas, so that the untrained ReLU ensemble's 200-step rollouts stay bounded (a trained model's
+    # deltas are a fraction of the state's scale too)
+    normaliser = dynamics.identity_normaliser(obs, act).replace(delta_std=jnp.full((obs,), 0.003))
+    start = jax.random.normal(k_start, (trajectories, obs))
+    reward = lambda s, a, s1: -jnp.sum(jnp.square(s1 - 0.5), -1) - 0.1 * jnp.sum(jnp.square(a), -1)  # noqa: E731
+    batch, member = aug.imagine(params, obs_norm, normaliser, reward, start, k_imagine, horizon=horizon)
+    adv = T.normalize_advantages(T.discounted_returns(batch.reward, batch.done))
+    return params, obs_norm, normaliser, batch, member, adv
+
+
+# --- the step before #75, kept as the reference ------------------------------------------------------------
+def _reference_objectives(params_old, obs_norm, normaliser, batch, member, adv, model_kl_weight=1.0):
+    """The surrogate and KL of ``pi~`` as computed before #75: the model's density of every member, then the
+    sampled one's; ``pi~_old``'s distributions recomputed in each KL evaluation."""
+    params_old = jax.lax.stop_gradient(params_old)
+    o, a, s1 = (x.reshape(-1, x.shape[-1]) for x in (batch.obs, batch.action, batch.next_obs))
+    a, k, rows = jnp.clip(a, -1.0, 1.0), member.reshape(-1), jnp.arange(member.size)
+
+    def log_prob(p):
+        mean, log_std = pol.policy_dist(p.policy, obs_norm, batch.obs)
+        every = dynamics.log_prob(p.model, normaliser, o, a, s1, p.model_log_std)  # [E, B]
+        return pol.log_prob(mean, log_std, batch.action) + every[k, rows].reshape(member.shape)
+
+    def dists(p):
+        z = dynamics.ensemble_apply(p.model, dynamics.normalise_inputs(normaliser, o, a))[k, rows]
+        return pol.policy_dist(p.policy, obs_norm, batch.obs), (z, jnp.broadcast_to(p.model_log_std, z.shape))
+
+    logp_old = log_prob(params_old)
+
+    def surrogate_fn(p):
+        return jnp.mean(jnp.exp(log_prob(p) - logp_old) * adv)
+
+    def kl_fn(p):
+        ((m0, s0), (z0, l0)), ((m1, s1_), (z1, l1)) = dists(params_old), dists(p)
+        return jnp.mean(pol.kl(m0, s0, m1, s1_)) + model_kl_weight * jnp.mean(pol.kl(z0, l0, z1, l1))
+
+    return surrogate_fn, kl_fn
+
+
+def _reference_fvp(kl_fn, params, v, damping):
+    hv = jax.jvp(jax.grad(kl_fn), (params,), (v,))[1]
+    return jax.tree_util.tree_map(lambda h, x: h + damping * x, hv, v)
+
+
+def reference_step(params, obs_norm, normaliser, batch, member, adv, *, block_cg=True, cg_iters=10,
+                   max_backtracks=15, hparams=T.TRPOHParams(), model_kl_weight=1.0):
+    """The joint TRPO step before #75 on ``blocks(params)``: ``(new params, TRPOInfo)``."""
+    surrogate, kl = _reference_objectives(params, obs_norm, normaliser, batch, member, adv, model_kl_weight)
+    surrogate_fn, kl_fn = (lambda b: surrogate(aug.from_blocks(b))), (lambda b: kl(aug.from_blocks(b)))
+    p = aug.blocks(params)
+    before = surrogate_fn(p)
+    g = jax.grad(surrogate_fn)(p)
+    solve = lambda matvec, b: cg(matvec, b, tol=0.0, atol=1e-5, maxiter=cg_iters)[0]  # noqa: E731
+    if block_cg:
+        zeros = jax.tree_util.tree_map(jnp.zeros_like, p)
+        x = tuple(solve(lambda v, i=i: _reference_fvp(kl_fn, p, tuple(v if j == i else z for j, z in enumerate(zeros)),
+                                                      hparams.damping)[i], g[i]) for i in range(len(p)))
+    else:
+        x = solve(lambda v: _reference_fvp(kl_fn, p, v, hparams.damping), g)
+    shs = T._tree_vdot(x, _reference_fvp(kl_fn, p, x, hparams.damping))
+    step_size = jnp.sqrt(2.0 * hparams.max_kl / (shs + 1e-8))
+    step_size = jnp.where(jnp.isfinite(step_size), step_size, 1.0)
+    full_step = jax.tree_util.tree_map(lambda v: step_size * v, x)
+    new, accepted, k, after, kl_after = T.line_search(
+        surrogate_fn, kl_fn, p, full_step, before, max_kl=hparams.max_kl, backtrack_ratio=hparams.backtrack_ratio,
+        max_backtracks=max_backtracks)
+    info = T.TRPOInfo(before, after, kl_after, accepted, k, jnp.sqrt(T._tree_vdot(g, g)), step_size)
+    return aug.from_blocks(new), info
+
+
+def optimised_step(params, obs_norm, normaliser, batch, member, adv, *, block_cg=True, cg_iters=10,
+                   max_backtracks=15, hparams=T.TRPOHParams(), model_kl_weight=1.0):
+    """The stage's joint step (:func:`olbo_jax.augmented.trpo_step`): ``(new params, TRPOInfo)``."""
+    opt = T.trpo(cg_iters=cg_iters, max_backtracks=max_backtracks, block_cg=block_cg)
+    new, _, info = aug.trpo_step(opt, opt.init(params), params, obs_norm, normaliser, batch, member, adv,
+                                 hparams=hparams, model_kl_weight=model_kl_weight)
+    return new, info
+
+
+STEPS = {"reference": reference_step, "optimised": optimised_step}
+
+
+def _max_abs_diff(a, b) -> float:
+    return max(float(jnp.max(jnp.abs(x - y))) for x, y in zip(jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b)))
+
+
+def main(argv=None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--small", action="store_true", help="CPU sizes: hidden 64 64, 5 trajectories of 200")
+    parser.add_argument("--hidden", type=int, nargs="+", default=None)
+    parser.add_argument("--trajectories", type=int, default=None)
+    parser.add_argument("--horizon", type=int, default=200)
+    parser.add_argument("--repeats", type=int, default=None)
+    parser.add_argument("--variants", nargs="+", default=["block", "shared"], choices=["block", "shared"])
+    args = parser.parse_args(argv)
+    hidden = tuple(args.hidden or ((64, 64) if args.small else (500, 500)))
+    trajectories = args.trajectories or (5 if args.small else 20)
+    repeats = args.repeats or (3 if args.small else 20)
+    case = make_case(jax.random.PRNGKey(0), hidden=hidden, trajectories=trajectories, horizon=args.horizon)
+    shapes = {"obs": 17, "act": 6, "ensemble": 5, "hidden": list(hidden), "batch": trajectories * args.horizon,
+              "cg_iters": 10, "max_backtracks": 15}
+    device = jax.devices()[0].device_kind
+    for variant in args.variants:
+        results = {}
+        for name, step in STEPS.items():
+            fn = jax.jit(lambda *c, step=step: step(*c, block_cg=variant == "block"))
+            compiled = fn.lower(*case).compile()
+            cost = compiled.cost_analysis()
+            cost = cost[0] if isinstance(cost, (list, tuple)) else cost
+            ms = 1e3 * median_time(compiled, *case, repeats=repeats)
+            results[name] = compiled(*case)
+            new, info = results[name]
+            print(json.dumps({"device": device, "variant": variant, "step": name, "ms": round(ms, 3),
+                              "gflop_xla": round(cost.get("flops", float("nan")) / 1e9, 3),
+                              "accepted": bool(info.accepted), "max_abs_step": _max_abs_diff(new, case[0]),
+                              "max_abs_diff_vs_reference": _max_abs_diff(new, results["reference"][0]),
+                              "repeats": repeats, **shapes}), flush=True)
+
+
+if __name__ == "__main__":
+    main()
