@@ -7,16 +7,17 @@ One synthetic case (an untrained policy and ensemble, identity normalisers, a ba
 rollouts of ``--horizon`` steps from ``N(0, I)`` starts, advantages from a quadratic reward), then, in one
 process, for each CG variant (``block``: one CG per block, the default; ``shared``: one CG over ``pi~``):
 
-- ``reference``: the joint step as it was before #75 (:func:`reference_step`): every Fisher product a fresh
-  ``jvp`` of ``grad`` over the whole of ``pi~``, so the policy's CG ran the model's passes too, and every
-  KL evaluation recomputed ``pi~_old``'s distributions;
+- ``reference``: the joint step as it was before #75 (:func:`reference_step`): every model evaluation ran
+  all ``E`` members on the batch and kept each transition's, every Fisher product was a fresh ``jvp`` of
+  ``grad``, every KL evaluation recomputed ``pi~_old``'s distributions;
 - ``optimised``: :func:`olbo_jax.augmented.trpo_step`, what the stage runs.
 
 Each is jitted, compiled outside the timing, called ``--repeats`` times; the median ms per step is printed
-as one JSON line per (variant, implementation), with the device, the shapes, XLA's FLOP count of the
-compiled step (its while loops counted once: the CG body's FLOPs are not multiplied by its iterations) and
-the largest difference from the reference's new parameters. :func:`reference_step` is also the reference of
-``tests/test_olbo.py``'s comparison.
+as one JSON line per (variant, implementation) with the device, the shapes, the largest difference from the
+reference's new parameters (and the step's size, for scale), and FLOPs: ``gflop_xla`` is XLA's count of the
+compiled step, which counts a while loop's body once, so ``gflop_est`` adds the model CG's other 9 Fisher
+products (``gflop_model_product``, :func:`model_product_gflop`). :func:`reference_step` is also the
+reference of ``tests/test_olbo.py``'s comparison.
 """
 
 from __future__ import annotations
@@ -123,6 +124,34 @@ def optimised_step(params, obs_norm, normaliser, batch, member, adv, *, block_cg
 STEPS = {"reference": reference_step, "optimised": optimised_step}
 
 
+def _gflop(fn, *args) -> float:
+    cost = jax.jit(fn).lower(*args).compile().cost_analysis()
+    return (cost[0] if isinstance(cost, (list, tuple)) else cost).get("flops", float("nan")) / 1e9
+
+
+def model_product_gflop(case) -> dict[str, float]:
+    """XLA's FLOPs of one Fisher product of the model block, per implementation: the reference's fresh
+    ``jvp`` of ``grad`` (its primal pass included), the optimised one's tangent pass alone (two products
+    less one, after one ``linearize``). XLA counts a while loop's body once, so a step's count leaves out
+    ``cg_iters - 1`` of these."""
+    params, obs_norm, normaliser, batch, member, adv = case
+
+    def reference(p, v):
+        kl = _reference_objectives(p, obs_norm, normaliser, batch, member, adv)[1]
+        return _reference_fvp(lambda m: kl(aug.from_blocks((p.policy, m))), aug.blocks(p)[1], v, 1e-5)
+
+    def optimised(p, v, n):
+        kl = aug.trpo_objectives(p, obs_norm, normaliser, batch, member, adv)[1]
+        op = T.fisher_operator(lambda m: kl(aug.from_blocks((p.policy, m))), aug.blocks(p)[1], 1e-5)
+        for _ in range(n):
+            v = op(v)
+        return v
+
+    v = aug.blocks(params)[1]
+    twice, once = (_gflop(lambda p, v, n=n: optimised(p, v, n), params, v) for n in (2, 1))
+    return {"reference": _gflop(reference, params, v), "optimised": twice - once}
+
+
 def _max_abs_diff(a, b) -> float:
     return max(float(jnp.max(jnp.abs(x - y))) for x, y in zip(jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b)))
 
@@ -143,18 +172,20 @@ def main(argv=None) -> None:
     shapes = {"obs": 17, "act": 6, "ensemble": 5, "hidden": list(hidden), "batch": trajectories * args.horizon,
               "cg_iters": 10, "max_backtracks": 15}
     device = jax.devices()[0].device_kind
+    product = model_product_gflop(case)  # either variant has one model-sized CG (block's policy CG is tiny)
     for variant in args.variants:
         results = {}
         for name, step in STEPS.items():
             fn = jax.jit(lambda *c, step=step: step(*c, block_cg=variant == "block"))
             compiled = fn.lower(*case).compile()
-            cost = compiled.cost_analysis()
-            cost = cost[0] if isinstance(cost, (list, tuple)) else cost
+            counted = _gflop(fn, *case)
             ms = 1e3 * median_time(compiled, *case, repeats=repeats)
             results[name] = compiled(*case)
             new, info = results[name]
             print(json.dumps({"device": device, "variant": variant, "step": name, "ms": round(ms, 3),
-                              "gflop_xla": round(cost.get("flops", float("nan")) / 1e9, 3),
+                              "gflop_xla": round(counted, 3), "gflop_model_product": round(product[name], 3),
+                              # the model's CG loop body (one product) counted once of its 10 trips
+                              "gflop_est": round(counted + 9 * product[name], 3),
                               "accepted": bool(info.accepted), "max_abs_step": _max_abs_diff(new, case[0]),
                               "max_abs_diff_vs_reference": _max_abs_diff(new, results["reference"][0]),
                               "repeats": repeats, **shapes}), flush=True)

@@ -277,7 +277,7 @@ def member_apply(params: Params, x: jax.Array, member: jax.Array, *, tile: int =
     first, count = tiles[:, 0], tiles[:, -1] - tiles[:, 0] + 1  # a tile's first member, how many it holds
     start = jnp.cumsum(count) - count  # its first pair
     pair = jnp.arange(pairs)
-    pair_tile = jnp.searchsorted(start, pair, side="right") - 1
+    pair_tile = jnp.searchsorted(start, pair, side="right", method="compare_all") - 1  # one fused op
     used = pair < start[-1] + count[-1]
     pair_member = jnp.where(used, first[pair_tile] + pair - start[pair_tile], 0)
     out = jax.vmap(_mlp)(jax.tree_util.tree_map(lambda p: p[pair_member], params), sorted_x[pair_tile])  # [P, tile, out]
