@@ -30,7 +30,8 @@ sample budget on TRPO steps over real batches (:mod:`olbo_jax.mf_trpo`).
 joint phase: ``olbo_trpo_iters_per_stage / olbo_trpo_steps`` rounds (800 / 10 = 80) of
 ``olbo_model_steps`` (40) Adam steps of the model's L1 loss on real minibatches, then ``olbo_trpo_steps``
 (10) TRPO steps of the augmented policy ``pi~ = (pi, M)`` of appendix E.1 (:mod:`olbo_jax.augmented`) on
-its own imagined rollouts, which move the policy, the model and the model's noise together. Phase 2 (the
+its own imagined rollouts, which move the policy, the model and the model's noise together (their natural
+gradient by one CG per block, policy and model; ``olbo_block_cg`` false: one shared CG over ``pi~``). Phase 2 (the
 full fit) still runs in joint stages: it first fits the model, as moved by the last stage's joint steps, to
 the newly collected data, and the alternation starts from there. The choice of phase 3 is a ``lax.cond`` on
 the traced stage counter, so a sweep stays one program (vmapped, XLA evaluates both branches).

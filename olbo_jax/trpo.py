@@ -29,9 +29,10 @@ model's passes); steps 3 and 4 are unchanged, on the joint ``D``. Exact CG would
 truncated, one shared CG fits its Krylov polynomial (the same for every block) to the block of largest
 curvature, and a block of small curvature gets hardly more than a scaled gradient.
 
-Conjugate gradient: ``jax.scipy.sparse.linalg.cg`` works on pytrees and under ``jit`` and ``vmap`` in
-jax 0.10 (a ``while_loop`` that stops at ``maxiter`` or ``|r|^2 <= atol^2``), so we use it with
-``maxiter=cg_iters`` and rllab's residual tolerance ``r.r < 1e-10`` (``atol = 1e-5``). Its products ``F v``
+Conjugate gradient: ``jax.scipy.sparse.linalg.cg``'s iteration (a ``while_loop`` that stops at ``maxiter`` or
+``|r|^2 <= atol^2``, on pytrees, under ``jit`` and ``vmap``) with ``maxiter=cg_iters`` and rllab's residual
+tolerance ``r.r < 1e-10`` (``atol = 1e-5``), less jax's first product ``A x0`` at ``x0 = 0``
+(:func:`conjugate_gradient`). Its products ``F v``
 share one forward and backward pass of ``D`` at ``theta`` (:func:`fisher_operator`, ``jax.linearize``): each
 is the tangent pass alone, the same arithmetic as a fresh forward-over-reverse product.
 
@@ -40,13 +41,13 @@ GAE (Schulman et al. 2016) is here too, on ``[..., T]`` arrays.
 
 from __future__ import annotations
 
+import functools
 from typing import Any, Callable, NamedTuple
 
 import chex
 import jax
 import jax.numpy as jnp
 from flax import struct
-from jax.scipy.sparse.linalg import cg
 
 PyTree = Any
 ScalarFn = Callable[[PyTree], jax.Array]
@@ -188,7 +189,7 @@ def _natural_gradient(surrogate_fn, kl_fn, params, damping, cg_iters, residual_t
     block-diagonal, the joint operator is the blocks' side by side.
     """
     g = jax.grad(surrogate_fn)(params)
-    solve = lambda matvec, b: cg(matvec, b, tol=0.0, atol=residual_tol**0.5, maxiter=cg_iters)[0]  # noqa: E731
+    solve = functools.partial(conjugate_gradient, maxiter=cg_iters, atol=residual_tol**0.5)
     if not block_cg:
         fisher = fisher_operator(kl_fn, params, damping)
         return solve(fisher, g), g, fisher
@@ -197,6 +198,29 @@ def _natural_gradient(surrogate_fn, kl_fn, params, damping, cg_iters, residual_t
     ops = [fisher_operator(lambda b, i=i: kl_fn(_with_block(params, i, b)), params[i], damping) for i in range(len(params))]
     x = _with_blocks(params, [solve(op, g[i]) for i, op in enumerate(ops)])
     return x, g, lambda v: _with_blocks(params, [op(v[i]) for i, op in enumerate(ops)])
+
+
+def conjugate_gradient(matvec: Callable[[PyTree], PyTree], b: PyTree, *, maxiter: int, atol: float) -> PyTree:
+    """``x ~ A^-1 b`` from ``x = 0``: ``jax.scipy.sparse.linalg.cg(matvec, b, tol=0, atol=atol, maxiter=maxiter)``
+    step for step, less its first product ``A 0`` (0: the first residual is ``b`` itself), so ``maxiter``
+    iterations cost ``maxiter`` products, not ``maxiter + 1``. Stops when ``r.r <= atol^2``.
+    """
+    tmap = jax.tree_util.tree_map
+    vdot = lambda x, y: sum(jax.tree_util.tree_leaves(tmap(  # noqa: E731  (jax's cg's precision)
+        functools.partial(jnp.vdot, precision=jax.lax.Precision.HIGHEST), x, y)))
+
+    def body(carry):
+        x, r, gamma, p, k = carry
+        ap = matvec(p)
+        alpha = gamma / vdot(p, ap)
+        x = tmap(lambda u, v: u + alpha * v, x, p)
+        r = tmap(lambda u, v: u - alpha * v, r, ap)
+        gamma_next = vdot(r, r)
+        beta = gamma_next / gamma
+        return x, r, gamma_next, tmap(lambda u, v: u + beta * v, r, p), k + 1
+
+    init = (jax.tree_util.tree_map(jnp.zeros_like, b), b, vdot(b, b), b, 0)
+    return jax.lax.while_loop(lambda c: (c[2] > atol**2) & (c[4] < maxiter), body, init)[0]
 
 
 def _with_blocks(like: tuple, blocks: list) -> tuple:
