@@ -30,7 +30,8 @@ sample budget on TRPO steps over real batches (:mod:`olbo_jax.mf_trpo`).
 joint phase: ``olbo_trpo_iters_per_stage / olbo_trpo_steps`` rounds (800 / 10 = 80) of
 ``olbo_model_steps`` (40) Adam steps of the model's L1 loss on real minibatches, then ``olbo_trpo_steps``
 (10) TRPO steps of the augmented policy ``pi~ = (pi, M)`` of appendix E.1 (:mod:`olbo_jax.augmented`) on
-its own imagined rollouts, which move the policy, the model and the model's noise together. Phase 2 (the
+its own imagined rollouts, which move the policy, the model and the model's noise together (their natural
+gradient by one CG per block, policy and model; ``olbo_block_cg`` false: one shared CG over ``pi~``). Phase 2 (the
 full fit) still runs in joint stages: it first fits the model, as moved by the last stage's joint steps, to
 the newly collected data, and the alternation starts from there. The choice of phase 3 is a ``lax.cond`` on
 the traced stage counter, so a sweep stays one program (vmapped, XLA evaluates both branches).
@@ -450,18 +451,11 @@ def _joint_iteration(s: _Setup, hp: HParams, policy_ref: pol.PolicyParams, state
         horizon=s.config.imagine_horizon, member_mode=s.config.imagine_member, obs_bound=hp.imagine_obs_bound,
     )
     features, adv, returns = _advantages(state, batch, hp)
-    surrogate_fn, kl_fn = augmented.trpo_objectives(
-        params, state.obs_norm, normaliser, batch, member, adv,
-        policy_ref=policy_ref if s.config.olbo_policy_kl else None, delta=hp.kl_radius,
+    new, trpo_state, info = augmented.trpo_step(
+        s.joint_optimizer, state.trpo_state, params, state.obs_norm, normaliser, batch, member, adv,
+        hparams=_trpo_hparams(hp), policy_ref=policy_ref if s.config.olbo_policy_kl else None, delta=hp.kl_radius,
         model_kl_weight=hp.olbo_model_kl_weight,
     )
-    # the blocks (policy, (model, std)) flatten to pi~'s leaves in the same order, so with one shared CG the
-    # step is the one on pi~ itself; with olbo_block_cg each block gets its own CG
-    new, trpo_state, info = s.joint_optimizer.update(
-        state.trpo_state, augmented.blocks(params), hparams=_trpo_hparams(hp),
-        surrogate_fn=lambda b: surrogate_fn(augmented.from_blocks(b)), kl_fn=lambda b: kl_fn(augmented.from_blocks(b)),
-    )
-    new = augmented.from_blocks(new)
     policy_kl, model_kl = augmented.kl_parts(params, new, state.obs_norm, normaliser, batch.obs, batch.action, member)
     state = state.replace(
         policy=new.policy, model=state.model.replace(params=new.model), model_log_std=new.model_log_std,
