@@ -14,8 +14,8 @@
 ``eval_with_collect`` (static, off by default; model-based algorithms only) moves phase 4 into the next
 stage's phase 1: one scan runs the ``episodes_per_stage`` exploration episodes and the ``eval_episodes``
 mean-action ones (OU sigma 0), and only the first reach the buffer, the normaliser, ``env_steps`` and
-``train_return``. On a GPU a 200-step scan costs about the same at batch 160 as at 150, so a second scan a
-stage is saved. Stage ``k``'s row then evaluates the policy at the *start* of stage ``k``, the one trained
+``train_return``. On a GPU a scan's cost hardly grows with its batch (the physics is latency-bound,
+benchmarks/RESULTS.md), so a second scan a stage is saved. Stage ``k``'s row then evaluates the policy at the *start* of stage ``k``, the one trained
 on ``eval_env_steps = k * episodes_per_stage * episode_length`` real steps, so a curve starts at the
 initial policy at 0 steps; phase 4 runs no episodes, and the policy after the last stage is evaluated by
 the collection phase run once more on the final state (:meth:`olbo_jax.sweep.Sweep.final_eval`). The PRNG

@@ -18,6 +18,7 @@ from olbo_jax import envs, rollout
 from olbo_jax.config import Config, ConfigError, make_config
 from olbo_jax.envs import physics
 
+from conftest import compiled_env
 from helpers import olbo
 
 WARP = physics.warp_unavailable()
@@ -36,9 +37,12 @@ _ENVS: dict = {}
 def _env(name: str, engine: str):
     """``(env, jitted reset, jitted step)``, built once per test process.
 
-    The JAX engine is traced at float32 matmul precision: at a GPU's default (TF32 on an H100) it misses
-    ``mj_step`` by more than 1e-4 (benchmarks/RESULTS.md).
+    On a GPU the JAX engine is traced at float32 matmul precision: at the default (TF32 on an H100) it misses
+    ``mj_step`` by more than 1e-4 (benchmarks/RESULTS.md). On a CPU it is conftest's, compiled once.
     """
+    if engine == "jax" and jax.default_backend() == "cpu":
+        case = compiled_env(name)
+        return case.env, case.reset, case.step
     if (name, engine) not in _ENVS:
         env = envs.make(name, physics=engine)
 
