@@ -19,14 +19,14 @@ from benchmarks.timing import median_time
 import jax.numpy as jnp
 
 from olbo_jax import envs, rollout
-from olbo_jax.envs.base import mjx
+from olbo_jax.envs.physics import mjx
 
 
 _time = median_time
 
 
 def _raw_loop(env, batch: int, steps: int):
-    m = env.mjx_model
+    m = env.engine.mjx_model  # the JAX engine's (benchmarks.physics_engines compares the engines)
 
     @jax.jit
     def run(key):
@@ -70,7 +70,7 @@ def main(argv=None) -> list[dict]:
     rows = []
     print(f"device: {jax.devices()[0].device_kind} ({jax.default_backend()}), jax {jax.__version__}", flush=True)
     for name in args.env:
-        env = envs.make(name, episode_length=args.steps)
+        env = envs.make(name, episode_length=args.steps, physics="jax")
         for batch in args.batch:
             key = jax.random.PRNGKey(0)
             raw = _time(_raw_loop(env, batch, args.steps), key, repeats=args.repeats)

@@ -57,7 +57,7 @@ def _raw_episodes_time(env_name: str, batches: list[int], steps: int, repeats: i
     """Seconds a raw ``vmap(mjx.step)`` loop takes for each batch of ``steps`` env steps, summed."""
     from olbo_jax import envs
 
-    env = envs.make(env_name, episode_length=steps)
+    env = envs.make(env_name, episode_length=steps, physics="jax")
     total = 0.0
     for b in batches:
         run = rollout_throughput._raw_loop(env, b, steps)
@@ -71,6 +71,8 @@ def stage_timing(env: str, algo: str, seeds: int, preset: str, profile: bool = F
     from olbo_jax import config as cfg
     from olbo_jax.sweep import Sweep
 
+    # the JAX engine, whose raw vmap(mjx.step) is this suite's floor (benchmarks.physics_engines: every engine)
+    overrides.setdefault("physics", "jax")
     config = cfg.make_config(env, algo, preset, seeds=tuple(range(seeds)), stages=2, **overrides)
     sweep = Sweep(config)
     state = sweep.init()
