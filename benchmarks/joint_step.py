@@ -1,4 +1,4 @@
-"""OLBO's joint TRPO step (issue #75): the optimised step against the one it replaced, on one batch.
+"""OLBO's joint TRPO step : the optimised step against the one it replaced, on one batch.
 
     python -m benchmarks.joint_step              # HalfCheetah's sizes (E.4): 5 x (23 -> 500 -> 500 -> 17), 4000 samples
     python -m benchmarks.joint_step --small      # a CPU smoke run: hidden 64, 1000 samples
@@ -7,7 +7,7 @@ One synthetic case (an untrained policy and ensemble, identity normalisers, a ba
 rollouts of ``--horizon`` steps from ``N(0, I)`` starts, advantages from a quadratic reward), then, in one
 process, for each CG variant (``block``: one CG per block, the default; ``shared``: one CG over ``pi~``):
 
-- ``reference``: the joint step as it was before #75 (:func:`reference_step`): every model evaluation ran
+- ``reference``: the joint step as it was before the optimisation (:func:`reference_step`): every model evaluation ran
   all ``E`` members on the batch and kept each transition's, every Fisher product was a fresh ``jvp`` of
   ``grad``, every KL evaluation recomputed ``pi~_old``'s distributions;
 - ``optimised``: :func:`olbo_jax.augmented.trpo_step`, what the stage runs.
@@ -52,9 +52,9 @@ def make_case(key, *, obs=17, act=6, ensemble=5, hidden=(500, 500), trajectories
     return params, obs_norm, normaliser, batch, member, adv
 
 
-# --- the step before #75, kept as the reference ------------------------------------------------------------
+# --- the step before the optimisation, kept as the reference ------------------------------------------------------------
 def _reference_objectives(params_old, obs_norm, normaliser, batch, member, adv, model_kl_weight=1.0):
-    """The surrogate and KL of ``pi~`` as computed before #75: the model's density of every member, then the
+    """The surrogate and KL of ``pi~`` as computed before the optimisation: the model's density of every member, then the
     sampled one's; ``pi~_old``'s distributions recomputed in each KL evaluation."""
     params_old = jax.lax.stop_gradient(params_old)
     o, a, s1 = (x.reshape(-1, x.shape[-1]) for x in (batch.obs, batch.action, batch.next_obs))
@@ -88,7 +88,7 @@ def _reference_fvp(kl_fn, params, v, damping):
 
 def reference_step(params, obs_norm, normaliser, batch, member, adv, *, block_cg=True, cg_iters=10,
                    max_backtracks=15, hparams=T.TRPOHParams(), model_kl_weight=1.0):
-    """The joint TRPO step before #75 on ``blocks(params)``: ``(new params, TRPOInfo)``."""
+    """The joint TRPO step before the optimisation, on ``blocks(params)``: ``(new params, TRPOInfo)``."""
     surrogate, kl = _reference_objectives(params, obs_norm, normaliser, batch, member, adv, model_kl_weight)
     surrogate_fn, kl_fn = (lambda b: surrogate(aug.from_blocks(b))), (lambda b: kl(aug.from_blocks(b)))
     p = aug.blocks(params)

@@ -102,11 +102,11 @@ class Config:
     olbo_trpo_iters_per_stage: int = 800  # TRPO steps of a joint stage in all (80 rounds)
     olbo_policy_kl: bool = False  # also enforce d_KL(pi, pi_k) <= kl_radius, eq. (4.3) (the paper drops it)
     # the joint step's natural gradient by one CG per block, the policy's and the model's (trpo.py), the
-    # default since issue #75: with it OLBO ends HalfCheetah's 720k steps at 746 +- 57 against L1-MB-TRPO's
+    # default: with it OLBO ends HalfCheetah's 720k steps at 746 +- 57 against L1-MB-TRPO's
     # 555 +- 124, the paper's claim (p = 0.034). false: one shared CG over pi~ (rllab's TRPO on the augmented
     # policy), whose 10 iterations fit the 1.3M-parameter model's curvature and give the model 99.97 % of
-    # each step: OLBO then ends at 160 +- 114, the claim reversed (p = 0.002; experiments/RESULTS.md). A
-    # config.json without the field ran before #75 with the shared CG (Config.from_json)
+    # each step: OLBO then ends at 160 +- 114, the claim reversed (p = 0.002; docs/experiments/olbo-block-cg.md). A
+    # config.json without the field ran with the shared CG, the default then (Config.from_json)
     olbo_block_cg: bool = True
     model_std_init: float = 0.1  # initial std of pi~'s model noise, in normalised-delta units
 

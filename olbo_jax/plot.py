@@ -66,8 +66,8 @@ def curves(
     return out
 
 
-# switches a label names against a fixed value, not the default: OLBO's curves with the shared CG (the default
-# until issue #75; a config.json without the field) stay "olbo", and one CG per block reads "olbo-block-cg"
+# switches a label names against a fixed value, not the default: OLBO's curves with the shared CG (once the
+# default; a config.json without the field) stay "olbo", and one CG per block reads "olbo-block-cg"
 # whatever the default, so the curves reported before and after keep their names
 _SWITCH_REFERENCE = {"olbo_block_cg": False}
 

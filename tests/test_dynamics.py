@@ -1,4 +1,4 @@
-"""Tests of the ensemble dynamics model (issue #3).
+"""Tests of the ensemble dynamics model.
 
 References: hand-worked numbers (losses), numpy (normaliser statistics, linear-system rollouts, a brute-force
 window check), the known linear system ``s' = A s + B a`` the fit must recover, and ``jax.scipy.stats.norm``

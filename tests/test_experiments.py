@@ -84,7 +84,7 @@ def test_every_job_of_every_figure_is_a_valid_paper_config(tmp_path, monkeypatch
     assert five.olbo_block_cg and five.olbo_model_kl_weight == (1.0,) and five.sweep_size == 5
     swimmer = configs["abl-swimmer-olbo-block-cg"]
     assert swimmer.env == "swimmer" and swimmer.olbo_block_cg and swimmer.sweep_size == 5
-    # the jobs that ran before block CG became the default (#75) keep the shared CG they ran with
+    # the jobs that ran before block CG became the default keep the shared CG they ran with
     assert not any(configs[n].olbo_block_cg for n in ("fig1-halfcheetah-olbo", "fig1-swimmer-olbo", "h1000-olbo"))
     # olbo-720k: each method's Figure 1 seeds split over three jobs of the paper's 24 stages, none in two
     parts = {name: configs[name] for name, *_ in figures.FIGURES["olbo-720k"]}

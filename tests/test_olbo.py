@@ -163,7 +163,7 @@ def test_paper_and_smoke_sizes_of_olbo():
 
 
 def test_olbo_defaults_to_block_cg_and_a_saved_config_keeps_the_cg_it_ran_with():
-    """One CG per block is the default (issue #75); a config.json from before the field ran the shared CG and
+    """One CG per block is the default; a config.json from before the field ran the shared CG and
     loads so; a baseline's saved value selects nothing and gives way to the default (resume compares them).
     Curves keep their names: "olbo-block-cg" where a run used one CG per block, whatever the default."""
     from olbo_jax import plot
@@ -291,7 +291,7 @@ def test_block_cg_steps_the_augmented_policy_inside_the_joint_radius():
 
 @pytest.mark.parametrize("block_cg", [True, False])
 def test_the_optimised_joint_step_takes_the_step_the_one_before_it_took(block_cg):
-    """Issue #75 made the joint step cheaper, not different: each transition's own member alone
+    """The optimisation made the joint step cheaper, not different: each transition's own member alone
     (dynamics.member_apply), pi~_old's distributions once, one primal pass for all of a CG's Fisher products,
     the policy's CG without the model's passes. On a fixed batch at float32 it takes the step of the
     computation before it (benchmarks/joint_step.reference_step, every member then the sampled one's) to

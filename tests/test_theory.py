@@ -141,7 +141,7 @@ def _rounded_copies(seed, n=50, s=4, a=3):
 
 
 def test_d_kl_of_policies_equal_up_to_rounding_is_zero():
-    """Issue #80: d_KL(pi, pi_ref) is 0 in math; it was NaN on 32 of these 50 pairs (16 the other way
+    """d_KL(pi, pi_ref) is 0 in math; it was NaN on 32 of these 50 pairs (16 the other way
     round), the KL rounding to -2.7e-16, and 1e-8 (the root of the rounding error) on the others."""
     pi, pi_ref, rho = _rounded_copies(80)
     assert 0 < np.max(np.abs(pi - pi_ref)) <= 1e-15  # they differ, by rounding only
