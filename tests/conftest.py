@@ -24,7 +24,7 @@ from olbo_jax import envs
 # --dist loadfile hands whole files to the workers in this order, so the small files fill in at the end and
 # the two workers finish together (longest first). Its default order, most tests first, put the
 # one-test files test_distributed and test_brax_sac last, and one worker ran them while the other idled.
-_LONGEST_FIRST = ("test_train_cli.py", "test_olbo.py", "test_reliability.py", "test_sweep.py",
+_LONGEST_FIRST = ("test_train_cli.py", "test_physics.py", "test_olbo.py", "test_reliability.py", "test_sweep.py",
                   "test_distributed.py", "test_brax_sac.py")
 
 
