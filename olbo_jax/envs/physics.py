@@ -321,8 +321,11 @@ class WarpEngine(_FlatEngine):
 
         def world(qpos, qvel, act, warm, time, ctrl):
             d = d0.replace(qpos=qpos, qvel=qvel, act=act, qacc_warmstart=warm, time=time, ctrl=ctrl)
-            for _ in range(nstep):  # a few FFI calls, unrolled (Warp captures them in one CUDA graph)
-                d = mjx.step(m, d)
+            if self.impl == "warp":  # a few FFI calls, unrolled (Warp captures them in one CUDA graph)
+                for _ in range(nstep):
+                    d = mjx.step(m, d)
+            else:  # MJX's JAX step traced once, not nstep times
+                d = jax.lax.fori_loop(0, nstep, lambda _, x: mjx.step(m, x), d)
             d = mjx.com_pos(m, mjx.kinematics(m, d))
             # Warp has no com_vel: each tracked body's cvel is the sum of cdof_j qvel_j over the dofs that
             # move it (all at the root's subtree COM), written into a full [nbody, 6] so that the tracked
