@@ -29,6 +29,7 @@ import numpy as np
 
 from olbo_jax import envs, rollout
 from olbo_jax.envs import physics
+from olbo_jax.sweep import compiler_options
 
 
 def available() -> list[str]:
@@ -63,8 +64,6 @@ def floor(engine: str, batch: int, steps: int) -> dict:
         s, kin = jax.vmap(eng.step)(s, ctrl)
         return s, kin.com_vel[:, 0, 0]
 
-    from olbo_jax.sweep import compiler_options
-
     run = jax.jit(lambda s: jax.lax.scan(body, s, None, length=steps), compiler_options=compiler_options(env))
     first, best = _timed(run, state)
     return dict(kind="floor", engine=engine, batch=batch, steps=steps, first_s=round(first, 2), run_s=round(best, 4),
@@ -73,8 +72,6 @@ def floor(engine: str, batch: int, steps: int) -> dict:
 
 def rollout_row(engine: str, episodes: tuple[int, int], steps: int) -> dict:
     """A stage's exploration and evaluation episodes through the env, as :mod:`olbo_jax.stage` runs them."""
-    from olbo_jax.sweep import compiler_options
-
     env = envs.make("halfcheetah", physics=engine, episode_length=steps)
 
     def policy(params, obs, key):

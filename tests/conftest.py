@@ -34,23 +34,39 @@ def pytest_collection_modifyitems(config, items):
 
 
 class CompiledEnv:
-    """An env on MJX's JAX engine with jitted single-env ``reset`` and ``step``, compiled once per process
-    (tests/test_envs.py checks that engine; tests/test_physics.py the others)."""
+    """An env with jitted single-env ``reset`` and ``step``, compiled once per process (tests/test_envs.py
+    checks the tasks on MJX's JAX engine; tests/test_physics.py every engine).
 
-    def __init__(self, name: str, **overrides):
+    Off the CPU the JAX engine is traced at float32 matmul precision: at a GPU's default (TF32 on an H100)
+    it misses ``mj_step`` by more than 1e-4 (benchmarks/RESULTS.md).
+    """
+
+    def __init__(self, name: str, physics: str = "jax"):
         self.name = name
-        self.env = envs.make(name, **{"physics": "jax", **overrides})
-        self.reset = jax.jit(self.env.reset)
-        self.step = jax.jit(self.env.step)
+        self.env = envs.make(name, physics=physics)
+        exact = physics == "jax" and jax.default_backend() != "cpu"
+
+        def compiled(fn):
+            if not exact:
+                return jax.jit(fn)
+
+            def run(*args):
+                with jax.default_matmul_precision("float32"):
+                    return fn(*args)
+
+            return jax.jit(run)
+
+        self.reset = compiled(self.env.reset)
+        self.step = compiled(self.env.step)
 
 
-_CACHE: dict[str, CompiledEnv] = {}
+_CACHE: dict[tuple[str, str], CompiledEnv] = {}
 
 
-def compiled_env(name: str) -> CompiledEnv:
-    if name not in _CACHE:
-        _CACHE[name] = CompiledEnv(name)
-    return _CACHE[name]
+def compiled_env(name: str, physics: str = "jax") -> CompiledEnv:
+    if (name, physics) not in _CACHE:
+        _CACHE[name, physics] = CompiledEnv(name, physics)
+    return _CACHE[name, physics]
 
 
 @pytest.fixture(scope="session", params=["swimmer", "halfcheetah", "noisy-halfcheetah"])

@@ -31,29 +31,10 @@ def _rel_err(x, ref) -> float:
     return float(np.max(np.abs(x - ref)) / max(np.max(np.abs(ref)), 1e-6))
 
 
-_ENVS: dict = {}
-
-
 def _env(name: str, engine: str):
-    """``(env, jitted reset, jitted step)``, built once per test process.
-
-    On a GPU the JAX engine is traced at float32 matmul precision: at the default (TF32 on an H100) it misses
-    ``mj_step`` by more than 1e-4 (benchmarks/RESULTS.md). On a CPU it is conftest's, compiled once.
-    """
-    if engine == "jax" and jax.default_backend() == "cpu":
-        case = compiled_env(name)
-        return case.env, case.reset, case.step
-    if (name, engine) not in _ENVS:
-        env = envs.make(name, physics=engine)
-
-        def exact(fn):
-            def run(*args):
-                with jax.default_matmul_precision("float32" if engine == "jax" else None):
-                    return fn(*args)
-            return jax.jit(run)
-
-        _ENVS[name, engine] = (env, exact(env.reset), exact(env.step))
-    return _ENVS[name, engine]
+    """``(env, jitted reset, jitted step)``, built once per test process (conftest's ``compiled_env``)."""
+    case = compiled_env(name, engine)
+    return case.env, case.reset, case.step
 
 
 @pytest.mark.parametrize("engine", ENGINES)

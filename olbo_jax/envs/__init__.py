@@ -12,7 +12,7 @@ with those attributes (a closed-form reward is what model-based training needs).
 from __future__ import annotations
 
 from olbo_jax.envs.base import EnvConstructor, MjxEnv, State
-from olbo_jax.envs.physics import ENGINES, Kinematics, PhysicsUnavailable
+from olbo_jax.envs.physics import ENGINES, Kinematics, PhysicsUnavailable, com_velocities
 from olbo_jax.envs.locomotion import HalfCheetah, NoisyHalfCheetah, Swimmer, load_brax_model
 
 _REGISTRY: dict[str, EnvConstructor] = {
@@ -55,6 +55,7 @@ __all__ = [
     "PhysicsUnavailable",
     "State",
     "Swimmer",
+    "com_velocities",
     "load_brax_model",
     "make",
     "names",

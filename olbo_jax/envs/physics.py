@@ -29,6 +29,7 @@ model so that no world can overflow them (:func:`contact_bounds`).
 
 from __future__ import annotations
 
+import abc
 import contextlib
 import functools
 import importlib.util
@@ -243,7 +244,7 @@ class JaxEngine:
         return self._refresh(d)
 
 
-class _FlatEngine:
+class _FlatEngine(abc.ABC):
     """An engine that steps a flat batch of worlds from their :class:`PhysicsState` (:func:`per_world`).
 
     Subclasses define ``_flat(nstep, qpos, qvel, act, warm, time, ctrl) -> (qpos, qvel, act, warm, time,
@@ -260,8 +261,9 @@ class _FlatEngine:
         self._step = per_world(functools.partial(self._flat, n_frames))
         self._kinematics = per_world(functools.partial(self._flat, 0))
 
+    @abc.abstractmethod
     def _flat(self, nstep: int, qpos, qvel, act, warm, time, ctrl) -> tuple[jax.Array, ...]:
-        raise NotImplementedError
+        """The engine's step of ``W`` worlds (``[W, ...]`` arrays in, the same out, plus ``com_vel``)."""
 
     def _split(self, out: tuple[jax.Array, ...]) -> tuple[PhysicsState, Kinematics]:
         qpos, qvel, act, warm, time, com_vel = out
