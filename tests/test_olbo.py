@@ -27,7 +27,7 @@ from olbo_jax import stage as stage_lib
 from olbo_jax import trpo as trpo_lib
 from olbo_jax.rollout import Transition
 
-from helpers import metrics, olbo, smoke_args
+from helpers import assert_pinned, metrics, olbo
 
 ROOT = Path(__file__).resolve().parents[1]
 if str(ROOT) not in sys.path:  # `benchmarks` is a top-level folder, not part of the installed package
@@ -476,12 +476,9 @@ def _finite_rows(rows):
                 assert math.isfinite(v), (r["stage"], key)
 
 
-def test_olbo_warm_starts_as_l1_mb_trpo_then_trains_policy_and_model_jointly(tmp_path, smoke_run):
-    out = tmp_path / "olbo"
+def test_olbo_warm_starts_as_l1_mb_trpo_then_trains_policy_and_model_jointly(smoke_run):
     # the options of the session's shared L1-MB-TRPO smoke run, with OLBO for the algorithm
-    proc = olbo("train", *smoke_args("olbo"), "--out", str(out))
-    assert proc.returncode == 0, proc.stderr
-    rows, l1 = metrics(out), metrics(smoke_run("l1-mb-trpo"))
+    rows, l1 = metrics(smoke_run("olbo")), metrics(smoke_run("l1-mb-trpo"))
     assert [r["stage"] for r in rows] == [0, 1]  # smoke: warm start 1 stage, then the joint phase
     _finite_rows(rows)
     warm, joint = rows
@@ -496,6 +493,7 @@ def test_olbo_warm_starts_as_l1_mb_trpo_then_trains_policy_and_model_jointly(tmp
     assert joint["olbo_model_kl"] > 0 and joint["olbo_model_loss"] > 0
     assert 0 < joint["trpo_kl"] <= joint["max_kl"] * (1 + 1e-5)
     assert joint["trpo_kl"] == pytest.approx(joint["olbo_policy_kl"] + joint["olbo_model_kl"], rel=1e-3, abs=1e-7)
+    assert_pinned("smoke-swimmer-olbo", rows)
 
 
 def test_l1_mb_trpo_with_the_discrepancy_loss_on_noisy_halfcheetah(tmp_path):
@@ -517,6 +515,7 @@ def test_l1_mb_trpo_with_the_discrepancy_loss_on_noisy_halfcheetah(tmp_path):
         kappa = r["discount"] / (1 - r["discount"])  # eq. (4.8), member means of linear terms
         assert r["dg_bound"] == pytest.approx(kappa * r["dg_eps1"] + kappa**2 * r["kl_radius"] * r["dg_eps_max"], rel=1e-4)
         assert r["dg_eps_max"] >= r["dg_eps1"]
+    assert_pinned("noisy-halfcheetah-l1-dg", rows)
     # smoke: the critic trains in stage 0 and is frozen after it; the loss term weighs in from stage 1
     assert [r["dg_active"] for r in rows] == [0.0, 1.0, 0.0, 1.0]
 

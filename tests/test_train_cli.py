@@ -11,7 +11,7 @@ import pytest
 
 from olbo_jax.config import ALGOS, SWEEPABLE
 
-from helpers import SMOKE, metrics, olbo, without_times
+from helpers import SMOKE, assert_pinned, metrics, olbo, without_times
 
 BASELINES = [a for a in ALGOS if a not in ("olbo", "mb-trpo")]
 
@@ -43,6 +43,7 @@ def test_each_algorithm_trains_and_writes_its_files(smoke_run, algo):
     steps = [r["env_steps"] for r in rows]
     assert steps[0] > 0 and steps[1] == 2 * steps[0]  # every stage spends the same real budget
     assert sorted(p.name for p in (out / "checkpoints").iterdir()) == ["1", "2"]
+    assert_pinned(f"smoke-swimmer-{algo}", rows)
 
 
 def test_mb_trpo_trains_several_model_losses_in_one_run(tmp_path):
@@ -53,6 +54,7 @@ def test_mb_trpo_trains_several_model_losses_in_one_run(tmp_path):
     assert [(r["stage"], r["model_loss"], r["seed"]) for r in rows] == [(0, "l1", 0), (0, "mse", 0), (1, "l1", 0), (1, "mse", 0)]
     assert rows[0]["train_return"] == rows[1]["train_return"]  # one seed: the same first data
     assert rows[0]["model_train_loss"] != rows[1]["model_train_loss"]
+    assert_pinned("smoke-swimmer-mb-trpo-l1-mse", rows)
 
 
 def test_model_based_budget_is_the_papers(smoke_run):
