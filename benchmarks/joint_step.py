@@ -2,6 +2,7 @@
 
     python -m benchmarks.joint_step              # HalfCheetah's sizes (E.4): 5 x (23 -> 500 -> 500 -> 17), 4000 samples
     python -m benchmarks.joint_step --small      # a CPU smoke run: hidden 64, 1000 samples
+    python -m benchmarks.joint_step --profile    # and a profiler trace of each: kernels and busy time a step
 
 One synthetic case (an untrained policy and ensemble, identity normalisers, a batch of ``pi~``'s own
 rollouts of ``--horizon`` steps from ``N(0, I)`` starts, advantages from a quadratic reward), then, in one
@@ -9,15 +10,19 @@ process, for each CG variant (``block``: one CG per block, the default; ``shared
 
 - ``reference``: the joint step as it was before the optimisation (:func:`reference_step`): every model evaluation ran
   all ``E`` members on the batch and kept each transition's, every Fisher product was a fresh ``jvp`` of
-  ``grad``, every KL evaluation recomputed ``pi~_old``'s distributions;
+  ``grad``, every KL evaluation recomputed ``pi~_old``'s distributions, the line search evaluated all 15
+  candidates;
 - ``optimised``: :func:`olbo_jax.augmented.trpo_step`, what the stage runs.
 
 Each is jitted, compiled outside the timing, called ``--repeats`` times; the median ms per step is printed
 as one JSON line per (variant, implementation) with the device, the shapes, the largest difference from the
 reference's new parameters (and the step's size, for scale), and FLOPs: ``gflop_xla`` is XLA's count of the
 compiled step, which counts a while loop's body once, so ``gflop_est`` adds the model CG's other 9 Fisher
-products (``gflop_model_product``, :func:`model_product_gflop`). :func:`reference_step` is also the
-reference of ``tests/test_olbo.py``'s comparison.
+products (``gflop_model_product``, :func:`model_product_gflop`). With ``--profile`` each compiled step also runs
+``--profile-calls`` times under ``jax.profiler.trace`` and the row adds, a step, the device ops (kernels on a
+GPU), their summed time (``busy_ms``), the busy fraction of the traced wall time and the costliest ops
+(:func:`benchmarks.stage_profile.summarize`). :func:`reference_step` is also the reference of
+``tests/test_olbo.py``'s comparison.
 """
 
 from __future__ import annotations
@@ -86,6 +91,22 @@ def _reference_fvp(kl_fn, params, v, damping):
     return jax.tree_util.tree_map(lambda h, x: h + damping * x, hv, v)
 
 
+def _reference_line_search(surrogate_fn, kl_fn, params, full_step, surrogate_before, *, max_kl, backtrack_ratio,
+                           max_backtracks):
+    """The line search as it was before: every one of the ``max_backtracks`` candidates evaluated (vmapped),
+    then the first acceptable taken (:func:`olbo_jax.trpo.line_search` now stops at it)."""
+    ratios = jnp.asarray(backtrack_ratio) ** jnp.arange(max_backtracks)
+    candidates = jax.vmap(lambda r: jax.tree_util.tree_map(lambda p, s: p + r * s, params, full_step))(ratios)
+    surrogates, kls = jax.vmap(surrogate_fn)(candidates), jax.vmap(kl_fn)(candidates)
+    ok = (surrogates > surrogate_before) & (kls <= max_kl) & jnp.isfinite(surrogates) & jnp.isfinite(kls)
+    accepted = jnp.any(ok)
+    k = jnp.where(accepted, jnp.argmax(ok), max_backtracks).astype(jnp.int32)
+    k_safe = jnp.minimum(k, max_backtracks - 1)
+    new = jax.tree_util.tree_map(lambda p, c: jnp.where(accepted, c[k_safe], p), params, candidates)
+    return (new, accepted, k, jnp.where(accepted, surrogates[k_safe], surrogate_before),
+            jnp.where(accepted, kls[k_safe], 0.0))
+
+
 def reference_step(params, obs_norm, normaliser, batch, member, adv, *, block_cg=True, cg_iters=10,
                    max_backtracks=15, hparams=T.TRPOHParams(), model_kl_weight=1.0):
     """The joint TRPO step before the optimisation, on ``blocks(params)``: ``(new params, TRPOInfo)``."""
@@ -105,7 +126,7 @@ def reference_step(params, obs_norm, normaliser, batch, member, adv, *, block_cg
     step_size = jnp.sqrt(2.0 * hparams.max_kl / (shs + 1e-8))
     step_size = jnp.where(jnp.isfinite(step_size), step_size, 1.0)
     full_step = jax.tree_util.tree_map(lambda v: step_size * v, x)
-    new, accepted, k, after, kl_after = T.line_search(
+    new, accepted, k, after, kl_after = _reference_line_search(
         surrogate_fn, kl_fn, p, full_step, before, max_kl=hparams.max_kl, backtrack_ratio=hparams.backtrack_ratio,
         max_backtracks=max_backtracks)
     info = T.TRPOInfo(before, after, kl_after, accepted, k, jnp.sqrt(T._tree_vdot(g, g)), step_size)
@@ -152,6 +173,28 @@ def model_product_gflop(case) -> dict[str, float]:
     return {"reference": _gflop(reference, params, v), "optimised": twice - once}
 
 
+def profile_step(compiled, case, calls: int = 3) -> dict:
+    """A profiler trace of ``calls`` calls of a compiled step: per step, its ops, busy ms, busy fraction, top ops."""
+    import glob
+    import tempfile
+    import time
+
+    from benchmarks.stage_profile import summarize
+
+    jax.block_until_ready(compiled(*case))
+    with tempfile.TemporaryDirectory() as trace_dir:
+        with jax.profiler.trace(trace_dir):
+            t0 = time.perf_counter()
+            for _ in range(calls):
+                jax.block_until_ready(compiled(*case))
+            wall = time.perf_counter() - t0
+        (path,) = glob.glob(f"{trace_dir}/**/*.xplane.pb", recursive=True)
+        summary = summarize(path, top=5)
+    return {"ops_per_step": round(summary["ops"] / calls), "busy_ms": round(1e3 * summary["busy_s"] / calls, 3),
+            "busy_fraction": round(summary["busy_s"] / wall, 3),
+            "top": [dict(t, ms=round(t["ms"] / calls, 3), count=round(t["count"] / calls)) for t in summary["top"]]}
+
+
 def _max_abs_diff(a, b) -> float:
     return max(float(jnp.max(jnp.abs(x - y))) for x, y in zip(jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b)))
 
@@ -164,6 +207,8 @@ def main(argv=None) -> None:
     parser.add_argument("--horizon", type=int, default=200)
     parser.add_argument("--repeats", type=int, default=None)
     parser.add_argument("--variants", nargs="+", default=["block", "shared"], choices=["block", "shared"])
+    parser.add_argument("--profile", action="store_true", help="also trace each step with jax.profiler")
+    parser.add_argument("--profile-calls", type=int, default=3)
     args = parser.parse_args(argv)
     hidden = tuple(args.hidden or ((64, 64) if args.small else (500, 500)))
     trajectories = args.trajectories or (5 if args.small else 20)
@@ -182,13 +227,14 @@ def main(argv=None) -> None:
             ms = 1e3 * median_time(compiled, *case, repeats=repeats)
             results[name] = compiled(*case)
             new, info = results[name]
+            profile = {"profile": profile_step(compiled, case, args.profile_calls)} if args.profile else {}
             print(json.dumps({"device": device, "variant": variant, "step": name, "ms": round(ms, 3),
                               "gflop_xla": round(counted, 3), "gflop_model_product": round(product[name], 3),
                               # the model's CG loop body (one product) counted once of its 10 trips
                               "gflop_est": round(counted + 9 * product[name], 3),
                               "accepted": bool(info.accepted), "max_abs_step": _max_abs_diff(new, case[0]),
                               "max_abs_diff_vs_reference": _max_abs_diff(new, results["reference"][0]),
-                              "repeats": repeats, **shapes}), flush=True)
+                              "repeats": repeats, **shapes, **profile}), flush=True)
 
 
 if __name__ == "__main__":

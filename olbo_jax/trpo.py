@@ -245,22 +245,37 @@ def line_search(
     """Picks ``params + ratio^k full_step`` for the least ``k < max_backtracks`` with
     ``surrogate > surrogate_before`` and ``kl <= max_kl`` (both finite); keeps ``params`` if none.
 
+    The candidates are tried in order in a ``while_loop`` that stops at the first acceptable one (rllab's
+    backtracking): the full step is usually accepted, so a step evaluates the objectives about once instead
+    of ``max_backtracks`` times, which for OLBO's joint step (the objectives run the 1.3M-parameter model)
+    was a third of its arithmetic. Under ``vmap`` the loop runs until every run has its candidate.
+
     Returns ``(new_params, accepted, k, surrogate_after, kl_after)``; ``k = max_backtracks`` if rejected.
     """
     ratios = jnp.asarray(backtrack_ratio) ** jnp.arange(max_backtracks)
-    candidates = jax.vmap(lambda r: jax.tree_util.tree_map(lambda p, s: p + r * s, params, full_step))(ratios)
-    surrogates = jax.vmap(surrogate_fn)(candidates)
-    kls = jax.vmap(kl_fn)(candidates)
-    ok = (surrogates > surrogate_before) & (kls <= max_kl) & jnp.isfinite(surrogates) & jnp.isfinite(kls)
-    accepted = jnp.any(ok)
-    k = jnp.where(accepted, jnp.argmax(ok), max_backtracks).astype(jnp.int32)
-    k_safe = jnp.minimum(k, max_backtracks - 1)
+
+    def candidate(k):
+        return jax.tree_util.tree_map(lambda p, s: p + ratios[k] * s, params, full_step)
+
+    def untried(carry):
+        k, found, _, _ = carry
+        return ~found & (k < max_backtracks)
+
+    def attempt(carry):
+        k, _, _, _ = carry
+        new = candidate(k)
+        surrogate, kl = surrogate_fn(new), kl_fn(new)
+        ok = (surrogate > surrogate_before) & (kl <= max_kl) & jnp.isfinite(surrogate) & jnp.isfinite(kl)
+        return jnp.where(ok, k, k + 1), ok, surrogate, kl
+
+    zero = jnp.zeros((), jnp.result_type(surrogate_before))
+    k, accepted, surrogate, kl = jax.lax.while_loop(untried, attempt, (jnp.int32(0), jnp.array(False), zero, zero))
     new_params = jax.tree_util.tree_map(
-        lambda p, c: jnp.where(accepted, c[k_safe], p), params, candidates
+        lambda p, c: jnp.where(accepted, c, p), params, candidate(jnp.minimum(k, max_backtracks - 1))
     )
-    surrogate_after = jnp.where(accepted, surrogates[k_safe], surrogate_before)
-    kl_after = jnp.where(accepted, kls[k_safe], 0.0)
-    return new_params, accepted, k, surrogate_after, kl_after
+    surrogate_after = jnp.where(accepted, surrogate, surrogate_before)
+    kl_after = jnp.where(accepted, kl, 0.0)
+    return new_params, accepted, k.astype(jnp.int32), surrogate_after, kl_after
 
 
 def trpo(cg_iters: int = 10, max_backtracks: int = 15, residual_tol: float = 1e-10, block_cg: bool = False) -> TRPO:

@@ -271,3 +271,23 @@ def test_no_acceptable_candidate_keeps_the_params(surrogate_fn, kl_fn):
         np.testing.assert_array_equal(a, b)
     assert not bool(info.accepted) and int(info.num_backtracks) == 15 and int(state.count) == 1
     assert float(info.kl_after) == 0.0 and float(info.surrogate_after) == float(info.surrogate_before)
+
+
+def test_the_line_search_stops_where_trying_every_candidate_would_choose():
+    """Against the search that evaluates all candidates then takes the first acceptable (the one before the
+    early stop, kept in benchmarks/joint_step.py), under vmap over runs that stop at different candidates:
+    KL(r) = 0.01 c r^2 along the step, so run c is accepted at the least k with c 0.8^(2k) <= 1."""
+    from benchmarks.joint_step import _reference_line_search
+
+    scales = jnp.array([0.5, 3.0, 40.0, 1e12])  # accepted at k = 0, 3, 9; never (k = 15)
+
+    def search(fn, c):
+        kl_fn = lambda p: 0.01 * c * jnp.sum(p["w"] ** 2)  # noqa: E731
+        surrogate_fn = lambda p: jnp.sum(p["w"])  # noqa: E731
+        params, step = {"w": jnp.zeros(2)}, {"w": jnp.array([1.0, 0.0])}
+        return fn(surrogate_fn, kl_fn, params, step, jnp.float32(0.0), max_kl=0.01, backtrack_ratio=0.8, max_backtracks=15)
+
+    new, old = (jax.jit(jax.vmap(functools.partial(search, fn)))(scales) for fn in (T.line_search, _reference_line_search))
+    assert [int(k) for k in new[2]] == [0, 3, 9, 15] == [int(k) for k in old[2]]
+    for a, b in zip(jax.tree_util.tree_leaves(new), jax.tree_util.tree_leaves(old)):
+        np.testing.assert_array_equal(a, b)
