@@ -10,11 +10,17 @@
 # Jobs: tests (tests/test_physics.py, Warp cases included), bench (benchmarks.physics_engines, with
 # $BENCH_FLAGS, e.g. "--engines warp mujoco --kinds floor stage"), learn (L1-MB-TRPO HalfCheetah, 5 seeds, 7 stages of 30k
 # steps, on warp then jax: the learning check of benchmarks/RESULTS.md), run200k (the 1-seed 200k run on
-# warp, from a cold compile cache, then again with it warm), joint (benchmarks.joint_step).
+# warp, from a cold compile cache, then again with it warm), joint (benchmarks.joint_step, with $JOINT_FLAGS),
+# h1000 (horizon1000's L1-MB-TRPO and default OLBO jobs, 4 seeds to 200k, one after the other), search (the
+# sample-efficiency search's arms, experiments/sample_efficiency.py, in $SEARCH_PROCS processes sharing the
+# card), heldout (the chosen arm and the paper preset on seeds 100-104, alone). The training jobs stop at a
+# stage boundary before $CALL_LIMIT s (default 570) since the script's start, and resume where they stopped.
 set -u
 OUT=${OUT:-/tmp/out}; mkdir -p "$OUT" /tmp/site /tmp/runs
 export PYTHONPATH=/tmp/site:$PWD PYTHONUNBUFFERED=1
 log() { echo "$(date -u +%H:%M:%S) $*" | tee -a "$OUT/machine.txt"; }
+START=$(date +%s)
+budget() { echo $(( START + ${CALL_LIMIT:-570} - $(date +%s) - ${1:-60} )); }  # seconds left, less a margin
 install() {
   stamp=/tmp/site/.installed-$(ls .whl | md5sum | cut -c1-12)
   [ -f "$stamp" ] || { python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --upgrade \
@@ -50,10 +56,22 @@ while [ $# -gt 0 ]; do
                  --compile-cache /tmp/cc-200k --out /tmp/runs/run200k-$pass > /tmp/runs/run200k-$pass.log 2>&1
                echo "rc $? wall $(python3 -c "import time; print(round(time.time() - $t0, 1))") s" | tee -a /tmp/runs/run200k-$pass.log
              done ;;
-    joint) python3 -m benchmarks.joint_step ${JOINT_FLAGS:-} 2>&1 | tail -c 6000 > "$OUT/joint.log"; tail -c 1500 "$OUT/joint.log" ;;
+    joint) python3 -m benchmarks.joint_step ${JOINT_FLAGS:-} 2>&1 | tail -c 12000 > "$OUT/joint.log"; tail -c 1500 "$OUT/joint.log" ;;
+    h1000) python3 -m experiments.figures horizon1000 --root /tmp/runs/h1000 --jobs h1000-l1-mb-trpo h1000-olbo-block-cg \
+             --budget $(budget 80) > /tmp/runs/h1000.log 2>&1; echo "rc $?" | tee -a /tmp/runs/h1000.log ;;
+    search) # arms in $SEARCH_PROCS processes (default 3), each a share of the card's memory
+            procs=${SEARCH_PROCS:-3}; arms=($(python3 -c "from experiments.figures import FIGURES; print(' '.join(j[0] for j in FIGURES['h1000-search']))"))
+            for ((p = 0; p < procs; p++)); do
+              mine=(); for ((i = p; i < ${#arms[@]}; i += procs)); do mine+=(${arms[i]}); done
+              XLA_PYTHON_CLIENT_MEM_FRACTION=$(python3 -c "print(round(0.9 / $procs, 2))") \
+                python3 -m experiments.figures h1000-search --root /tmp/runs/search --jobs ${mine[@]} --budget $(budget 90) \
+                > /tmp/runs/search-$p.log 2>&1 &
+            done; wait; tail -n 3 /tmp/runs/search-*.log ;;
+    heldout) python3 -m experiments.sample_efficiency heldout --root /tmp/runs/search --budget $(budget 70) \
+               > /tmp/runs/heldout.log 2>&1; echo "rc $?" | tee -a /tmp/runs/heldout.log; tail -n 3 /tmp/runs/heldout.log ;;
     *) log "unknown job $job"; exit 2 ;;
   esac
   log "end $job"
 done
 # the runs' config, metrics and logs (no checkpoints) in one archive
-(cd /tmp/runs && tar czf "$OUT/runs.tgz" $(find . -name config.json -o -name metrics.jsonl -o -name '*.log') 2>/dev/null) || true
+(cd /tmp/runs && tar czf "$OUT/runs.tgz" $(find . -name config.json -o -name metrics.jsonl -o -name final_eval.jsonl -o -name '*choice.json' -o -name '*.log') 2>/dev/null) || true

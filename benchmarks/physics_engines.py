@@ -10,8 +10,10 @@ CUDA device and warp-lang are present, ``mujoco``), on brax's ``half_cheetah.xml
   linear tanh policy, at each batch ``--batches`` (160: one HalfCheetah stage's 150 + 10 episodes);
 * ``rollout``: :func:`olbo_jax.rollout.collect_groups` of a stage's 150 exploration and 10 evaluation
   episodes through the env, against the floor at 160;
-* ``stage``: a paper-preset L1-MB-TRPO stage per phase, HalfCheetah and Swimmer, first (compile + run)
-  and steady; the first's excess over the steady one is the compile time.
+* ``stage``: a paper-preset stage per phase of each of ``--algos`` (L1-MB-TRPO by default) on each of
+  ``--envs`` (HalfCheetah and Swimmer), first (compile + run) and steady; the first's excess over the
+  steady one is the compile time. OLBO's rows start at the joint phase (``warmup_stages=0``): both timed
+  stages are joint stages, 80 rounds of 40 model steps and 10 joint TRPO steps.
 
 Rows go to ``DIR/physics_engines.jsonl`` as they finish (JSON lines, each with its engine and device).
 """
@@ -86,18 +88,21 @@ def rollout_row(engine: str, episodes: tuple[int, int], steps: int) -> dict:
                 ms_per_env_step=round(1e3 * best / steps, 3), env_steps_per_s=round(n * steps / best))
 
 
-def stage_row(engine: str, env: str, preset: str, seeds: int = 1, **overrides) -> dict:
-    """First and steady L1-MB-TRPO stage of ``seeds`` vmapped runs, per phase (``time_*`` seconds)."""
+def stage_row(engine: str, env: str, preset: str, seeds: int = 1, algo: str = "l1-mb-trpo", **overrides) -> dict:
+    """First and steady ``algo`` stage of ``seeds`` vmapped runs, per phase (``time_*`` seconds); OLBO's
+    are joint stages (``warmup_stages=0``)."""
     from olbo_jax import config as cfg
     from olbo_jax.sweep import Sweep
 
-    config = cfg.make_config(env, "l1-mb-trpo", preset, seeds=tuple(range(seeds)), stages=2, physics=engine, **overrides)
+    if algo == "olbo":
+        overrides = {"warmup_stages": 0, **overrides}
+    config = cfg.make_config(env, algo, preset, seeds=tuple(range(seeds)), stages=2, physics=engine, **overrides)
     sweep = Sweep(config)
     state = sweep.init()
     jax.block_until_ready(state)
     state, _, first = sweep.run_stage(state)
     state, metrics, steady = sweep.run_stage(state)
-    row = dict(kind="stage", engine=engine, env=env, preset=preset, seeds=seeds,
+    row = dict(kind="stage", engine=engine, env=env, algo=algo, preset=preset, seeds=seeds,
                first={k: round(v, 3) for k, v in first.items()}, steady={k: round(v, 3) for k, v in steady.items()},
                compile_s=round(first["time_stage"] - steady["time_stage"], 2),
                eval_return=[round(float(x), 2) for x in np.atleast_1d(metrics["eval_return"])])
@@ -111,6 +116,8 @@ def main(argv=None) -> list[dict]:
     p.add_argument("--engines", nargs="+", default=None, help="default: every engine that runs here")
     p.add_argument("--batches", nargs="+", type=int, default=None, help="floor batches (default 160 1024)")
     p.add_argument("--kinds", nargs="+", default=["floor", "rollout", "stage"])
+    p.add_argument("--algos", nargs="+", default=["l1-mb-trpo"], help="the stage rows' algorithms")
+    p.add_argument("--envs", nargs="+", default=["halfcheetah", "swimmer"], help="the stage rows' envs")
     args = p.parse_args(argv)
     args.out.mkdir(parents=True, exist_ok=True)
     dev = jax.devices()[0]
@@ -134,7 +141,7 @@ def main(argv=None) -> list[dict]:
             jobs.append((rollout_row, engine, (4, 2) if args.small else (150, 10), steps))
         if "stage" in args.kinds:
             preset = "smoke" if args.small else "paper"
-            jobs += [(stage_row, engine, "halfcheetah", preset), (stage_row, engine, "swimmer", preset)]
+            jobs += [(stage_row, engine, env, preset, 1, algo) for algo in args.algos for env in args.envs]
     for fn, *a in jobs:
         try:
             record(fn(*a))
