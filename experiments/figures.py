@@ -27,6 +27,19 @@ from pathlib import Path
 import numpy as np
 
 MB_LOSSES = ("l1", "l2", "mse")
+# the paper preset at 1000-step episodes (horizon1000's jobs): imagined rollouts stay 200 steps (E.4.3)
+H1000 = {"episode_length": 1000, "episodes_per_stage": 25, "imagine_horizon": 200}
+# the sample-efficiency search's arms (h1000-search): (name, stages to 200k, overrides of H1000). The levers
+# that set no shape cost nothing to add to one program; these set shapes, one program each: imagined samples
+# a TRPO step (4k: the paper's; 40k: 200 imagined trajectories), TRPO steps a stage, real episodes a stage
+# (10: stages of 10k steps, the buffer kept at 120k transitions), the policy's width
+SEARCH_ARMS = (
+    ("base", 8, {}),
+    ("batch40k", 8, {"trpo_batch_size": 40_000}),
+    ("batch40k-iters300", 8, {"trpo_batch_size": 40_000, "trpo_iters_per_stage": 300}),
+    ("batch40k-stages10k", 20, {"trpo_batch_size": 40_000, "episodes_per_stage": 10, "buffer_stages": 12}),
+    ("batch40k-iters300-policy64", 8, {"trpo_batch_size": 40_000, "trpo_iters_per_stage": 300, "policy_hidden": (64, 64)}),
+)
 # (job name, env, algo, seeds, stages, overrides); seeds: a count (seeds 0 ... n-1) or the seeds themselves,
 # a tuple, for a job split over programs (olbo-720k). Stages reach the paper's x-axis: HalfCheetah 150
 # episodes x 200 steps = 3e4 per stage, to ~7e5 (24 stages); Swimmer 60 x 200 = 1.2e4, to ~1.6e5 (14).
@@ -40,11 +53,11 @@ FIGURES = {
     )],
     "figure2": [("fig2-noisy-l1-dg", "noisy-halfcheetah", "l1-mb-trpo", 4, 47, {"dg_coef": (0.0, 1e-3)})],
     # 25 episodes of 1000 steps a stage (the paper's HalfCheetah stage is 30k steps), so that the stages end
-    # at 50k, 100k and 200k steps, where the comparison with Brax SAC is read; 8 stages reach 200k
-    "horizon1000": [(f"h1000-{algo}", "halfcheetah", algo, 4, 8, {"episode_length": 1000, "episodes_per_stage": 25,
-                                                                 "imagine_horizon": 200,
-                                                                 **({"olbo_block_cg": False} if algo == "olbo" else {})})
-                    for algo in ("l1-mb-trpo", "olbo")],
+    # at 50k, 100k and 200k steps, where the comparison with Brax SAC is read; 8 stages reach 200k. OLBO
+    # twice: with its default joint step (one CG per block) and with the shared CG (the default before)
+    "horizon1000": [(f"h1000-{algo}{suffix}", "halfcheetah", algo, 4, 8, {**H1000, **extra})
+                    for algo, suffix, extra in (("l1-mb-trpo", "", {}), ("olbo", "-block-cg", {}),
+                                                ("olbo", "", {"olbo_block_cg": False}))],
     # not a figure of the paper: OLBO's joint step with one CG per block (policy, model) instead of one shared
     # CG, at model-KL weights 1 (the paper's joint KL) and 100, 2 seeds each, 3 joint stages after the 3
     # warm-up ones (docs/experiments/olbo-block-cg.md); the second job is the same at Figure 1's size, 5 seeds
@@ -75,12 +88,20 @@ FIGURES = {
                    "halfcheetah", "olbo", seeds, 24, overrides)
                   for variant, overrides in (("", {"olbo_block_cg": False}), ("-block-cg", {"olbo_block_cg": True}))
                   for seeds in ((0,), (1, 2), (3, 4))],
+    # not a figure of the paper: the search of a sample-efficient L1-MB-TRPO at 1000-step episodes
+    # (experiments/sample_efficiency.py, docs/experiments/sample-efficiency.md). Seeds 0-4 only: the chosen
+    # arm is reported on seeds 100-104, which no arm saw. Each arm is one program that also sweeps GAE's
+    # lambda (0.95, the usual choice at long horizons, and the paper's 1.0); the evaluation runs in the
+    # collection scan (eval_with_collect), one 1000-step scan a stage fewer
+    "h1000-search": [(f"h1000s-{arm}", "halfcheetah", "l1-mb-trpo", 5, stages,
+                      {**H1000, "eval_with_collect": True, "gae_lambda": (0.95, 1.0), **overrides})
+                     for arm, stages, overrides in SEARCH_ARMS],
 }
 # a figure's run folders are those under --root named with one of its prefixes (job_dirs)
 PREFIX = {"figure1": ("fig1-",), "figure2": ("fig2-",), "horizon1000": ("h1000-",),
           "olbo-block-cg": ("abl-halfcheetah-olbo-block-cg", "abl-swimmer-olbo-block-cg"),
           "obs-bound": ("abl-halfcheetah-l1-obs-bound",), "dg-bounded": ("abl-noisy-l1-dg-bounded",),
-          "olbo-720k": ("olbo-720k-",)}
+          "olbo-720k": ("olbo-720k-",), "h1000-search": ("h1000s-",), "h1000-heldout": ("h1000h-",)}
 # runs of other figures drawn in a figure's plots as its reference (the ablations against the paper's
 # figures; a curve's label names its non-default settings, so the two never merge). Not figure1's OLBO in
 # olbo-720k's: its seeds are the same curve's, run again (plot.curves refuses a seed in two folders)

@@ -86,6 +86,11 @@ def test_every_job_of_every_figure_is_a_valid_paper_config(tmp_path, monkeypatch
     assert swimmer.env == "swimmer" and swimmer.olbo_block_cg and swimmer.sweep_size == 5
     # the jobs that ran before block CG became the default keep the shared CG they ran with
     assert not any(configs[n].olbo_block_cg for n in ("fig1-halfcheetah-olbo", "fig1-swimmer-olbo", "h1000-olbo"))
+    assert configs["h1000-olbo-block-cg"].olbo_block_cg and configs["h1000-olbo-block-cg"].episode_length == 1000
+    # the sample-efficiency search: seeds 0-4 only (100-104 are held out), every arm at 1000-step episodes
+    search = [configs[name] for name, *_ in figures.FIGURES["h1000-search"]]
+    assert {(c.seeds, c.gae_lambda, c.episode_length, c.eval_with_collect) for c in search} == {
+        ((0, 1, 2, 3, 4), (0.95, 1.0), 1000, True)}
     # olbo-720k: each method's Figure 1 seeds split over three jobs of the paper's 24 stages, none in two
     parts = {name: configs[name] for name, *_ in figures.FIGURES["olbo-720k"]}
     assert sorted((c.olbo_block_cg, c.seeds) for c in parts.values()) == [
@@ -102,7 +107,7 @@ def test_every_job_of_every_figure_is_a_valid_paper_config(tmp_path, monkeypatch
     # no figure's runs are globbed into another's by its prefix
     names = [name for jobs in figures.FIGURES.values() for name, *_ in jobs]
     for figure, prefixes in figures.PREFIX.items():
-        assert {n for n in names if n.startswith(prefixes)} == {name for name, *_ in figures.FIGURES[figure]}
+        assert {n for n in names if n.startswith(prefixes)} == {name for name, *_ in figures.FIGURES.get(figure, ())}
 
 
 def test_every_claim_names_curves_that_some_figure_job_draws(tmp_path):
@@ -376,3 +381,42 @@ def test_report_reads_jobs_flat_or_by_experiment_and_card_but_not_replications(t
     dirs = figures.figure_dirs(tmp_path, "figure1")
     assert [d.relative_to(tmp_path).as_posix() for d in dirs] == [
         "fig1-swimmer-mb-trpo", "figure1-swimmer/cpu-2026-01-01/fig1-swimmer-mf-trpo"]
+
+
+def test_the_search_chooses_on_seeds_0_4_and_holds_out_100_104(tmp_path, monkeypatch):
+    """``choose`` takes the (arm, lambda) curve with the best mean at 200k; ``heldout`` trains that arm at that
+    lambda, then the paper preset, on seeds 100-104 only, and keeps its first choice on a resumed call."""
+    import json
+
+    from experiments import sample_efficiency as se
+    from olbo_jax import train
+
+    root = tmp_path / "runs"
+    best = "h1000s-batch40k"
+    for name, env, algo, seeds, _, overrides in figures.FIGURES["h1000-search"]:
+        # every arm scores its run index; the best arm's lambda-0.95 runs (runs 0-4) score 100 more
+        _fake_run(root, name, env, algo, preset="paper", seeds=tuple(range(seeds)), step=100_000,
+                  returns=lambda k, r, name=name: k * (1.0 + r["run"] + 100.0 * (name == best and r["gae_lambda"] == 0.95)),
+                  **overrides)
+    choice = se.choose(root)
+    assert (choice["job"], choice["gae_lambda"], choice["env_steps"]) == (best, 0.95, 200_000)
+    assert choice["final"][0] == pytest.approx(3.0 + 100.0)  # stage 1, runs 0-4: mean of 1 + run + 100
+    trained = []
+    monkeypatch.setattr(train, "train", lambda config, out, **kw: trained.append((out.name, config)) or 0)
+    assert se.heldout(root, budget=60) == 0
+    (chosen_name, chosen), (paper_name, paper) = trained
+    assert chosen_name == "h1000h-batch40k-lambda0.95" and paper_name == "h1000h-paper"
+    assert chosen.seeds == paper.seeds == se.HELDOUT_SEEDS
+    assert (chosen.gae_lambda, chosen.trpo_batch_size, chosen.episode_length, chosen.eval_with_collect) == ((0.95,), 40_000, 1000, True)
+    assert (paper.gae_lambda, paper.trpo_batch_size, paper.episode_length, paper.eval_with_collect) == ((1.0,), 4000, 1000, False)
+    # a second call keeps the recorded choice even if the search's folders changed since
+    saved = json.loads((root / se.CHOICE_FILE).read_text())
+    assert saved["job"] == best
+    (root / se.CHOICE_FILE).write_text(json.dumps(dict(saved, job="h1000s-base", gae_lambda=1.0)))
+    trained.clear()
+    se.heldout(root, budget=60)
+    assert trained[0][0] == "h1000h-base-lambda1"
+    # the report has a row per (arm, lambda), best first
+    text = se.report(root, tmp_path / "results")
+    rows = [line for line in text.splitlines() if line.startswith("| batch") or line.startswith("| base")]
+    assert len(rows) == 2 * len(figures.FIGURES["h1000-search"]) and rows[0].startswith("| batch40k | 0.95 |")
