@@ -128,18 +128,28 @@ def run(figure: str, root: Path, budget: float, fraction: float = 1.0, jobs: tup
     0.5, ... then 1), so that a figure cut short by the device budget still has every method on it.
     """
     from olbo_jax import config as cfg
-    from olbo_jax import runlog, train
 
-    deadline = time.monotonic() + budget
+    jobs_to_run = []
     for name, env, algo, seeds, stages, overrides in FIGURES[figure]:
         if jobs and name not in jobs:
             continue
-        out = root / name
         stages = min(stages, max(1, math.ceil(fraction * stages)))
         seeds = tuple(range(seeds)) if isinstance(seeds, int) else tuple(seeds)
-        config = cfg.make_config(env, algo, "paper", seeds=seeds, stages=stages, **overrides)
+        jobs_to_run.append((name, cfg.make_config(env, algo, "paper", seeds=seeds, stages=stages, **overrides)))
+    return train_jobs(jobs_to_run, root, budget)
+
+
+def train_jobs(jobs: list[tuple[str, object]], root: Path, budget: float) -> int:
+    """Trains each ``(name, config)`` into ``root/name`` in order, resuming a folder's run from its checkpoint
+    and skipping one that has all its stages, until ``budget`` seconds have passed (then at a stage boundary:
+    exit status 130, as an interrupted ``olbo train``); the first failing job's status otherwise."""
+    from olbo_jax import runlog, train
+
+    deadline = time.monotonic() + budget
+    for name, config in jobs:
+        out = root / name
         done = len(runlog.read_metrics(out / runlog.METRICS_FILE)) // config.sweep_size if out.exists() else 0
-        if done >= stages:
+        if done >= config.stages:
             continue
         if time.monotonic() > deadline:
             print(f"experiments: budget spent before {name}", file=sys.stderr)

@@ -20,7 +20,6 @@ from __future__ import annotations
 import argparse
 import json
 import sys
-import time
 from pathlib import Path
 
 
@@ -73,7 +72,6 @@ def heldout_jobs(choice: dict) -> list[tuple[str, int, dict]]:
 def heldout(root: Path, budget: float) -> int:
     """Trains :func:`heldout_jobs` of the choice under ``root`` on :data:`HELDOUT_SEEDS`, resuming, until ``budget`` s."""
     from olbo_jax import config as cfg
-    from olbo_jax import runlog, train
 
     choice_path = root / CHOICE_FILE
     if choice_path.exists():  # a resumed call keeps the first call's choice
@@ -84,20 +82,9 @@ def heldout(root: Path, budget: float) -> int:
         choice_path.write_text(json.dumps({k: v for k, v in choice.items() if k != "path"}, indent=1) + "\n")
     print(f"experiments: chosen {choice['job']} at gae_lambda {choice['gae_lambda']:g}: "
           f"{choice['final'][0]:.1f} +- {choice['final'][1]:.1f} on seeds 0-4", file=sys.stderr)
-    deadline = time.monotonic() + budget
-    for name, stages, overrides in heldout_jobs(choice):
-        out = root / name
-        config = cfg.make_config("halfcheetah", "l1-mb-trpo", "paper", seeds=HELDOUT_SEEDS, stages=stages, **overrides)
-        done = len(runlog.read_metrics(out / runlog.METRICS_FILE)) // config.sweep_size if out.exists() else 0
-        if done >= stages:
-            continue
-        if time.monotonic() > deadline:
-            print(f"experiments: budget spent before {name}", file=sys.stderr)
-            return 130
-        status = train.train(config, out, resume=runlog.holds_run(out), progress=sys.stderr.isatty(), deadline=deadline)
-        if status != 0:
-            return status
-    return 0
+    return figures.train_jobs(
+        [(name, cfg.make_config("halfcheetah", "l1-mb-trpo", "paper", seeds=HELDOUT_SEEDS, stages=stages, **overrides))
+         for name, stages, overrides in heldout_jobs(choice)], root, budget)
 
 
 def _cells(at: list[dict]) -> str:
