@@ -57,17 +57,17 @@ while [ $# -gt 0 ]; do
                echo "rc $? wall $(python3 -c "import time; print(round(time.time() - $t0, 1))") s" | tee -a /tmp/runs/run200k-$pass.log
              done ;;
     joint) python3 -m benchmarks.joint_step ${JOINT_FLAGS:-} 2>&1 | tail -c 12000 > "$OUT/joint.log"; tail -c 1500 "$OUT/joint.log" ;;
-    h1000) python3 -m experiments.figures horizon1000 --root /tmp/runs/h1000 --jobs h1000-l1-mb-trpo h1000-olbo-block-cg \
+    h1000) python3 -m experiments.figures horizon1000 --root /tmp/runs/h1000 --jobs ${H1000_JOBS:-h1000-l1-mb-trpo h1000-olbo-block-cg} \
              --budget $(budget 80) > /tmp/runs/h1000.log 2>&1; echo "rc $?" | tee -a /tmp/runs/h1000.log ;;
-    search) # arms in $SEARCH_PROCS processes (default 3), each a share of the card's memory
-            procs=${SEARCH_PROCS:-3}; arms=($(python3 -c "from experiments.figures import FIGURES; print(' '.join(j[0] for j in FIGURES['h1000-search']))"))
+    search) # arms ($SEARCH_JOBS, default all) in $SEARCH_PROCS processes (default 3), each a share of the card's memory
+            procs=${SEARCH_PROCS:-3}; arms=(${SEARCH_JOBS:-$(python3 -c "from experiments.figures import FIGURES; print(' '.join(j[0] for j in FIGURES['h1000-search']))")})
             for ((p = 0; p < procs; p++)); do
               mine=(); for ((i = p; i < ${#arms[@]}; i += procs)); do mine+=(${arms[i]}); done
               XLA_PYTHON_CLIENT_MEM_FRACTION=$(python3 -c "print(round(0.9 / $procs, 2))") \
                 python3 -m experiments.figures h1000-search --root /tmp/runs/search --jobs ${mine[@]} --budget $(budget 90) \
                 > /tmp/runs/search-$p.log 2>&1 &
             done; wait; tail -n 3 /tmp/runs/search-*.log ;;
-    heldout) python3 -m experiments.sample_efficiency heldout --root /tmp/runs/search --budget $(budget 70) \
+    heldout) python3 -m experiments.sample_efficiency heldout --root /tmp/runs/search --budget $(budget 70) ${HELDOUT_FLAGS:-} \
                > /tmp/runs/heldout.log 2>&1; echo "rc $?" | tee -a /tmp/runs/heldout.log; tail -n 3 /tmp/runs/heldout.log ;;
     *) log "unknown job $job"; exit 2 ;;
   esac

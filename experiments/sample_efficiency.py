@@ -69,8 +69,9 @@ def heldout_jobs(choice: dict) -> list[tuple[str, int, dict]]:
     return [(f"h1000h-{arm}-lambda{choice['gae_lambda']:g}", stages, chosen), ("h1000h-paper", 8, dict(figures.H1000))]
 
 
-def heldout(root: Path, budget: float) -> int:
-    """Trains :func:`heldout_jobs` of the choice under ``root`` on :data:`HELDOUT_SEEDS`, resuming, until ``budget`` s."""
+def heldout(root: Path, budget: float, paper: bool = True) -> int:
+    """Trains :func:`heldout_jobs` of the choice under ``root`` on :data:`HELDOUT_SEEDS`, resuming, until ``budget`` s;
+    without ``paper``, the chosen arm alone."""
     from olbo_jax import config as cfg
 
     choice_path = root / CHOICE_FILE
@@ -84,7 +85,7 @@ def heldout(root: Path, budget: float) -> int:
           f"{choice['final'][0]:.1f} +- {choice['final'][1]:.1f} on seeds 0-4", file=sys.stderr)
     return figures.train_jobs(
         [(name, cfg.make_config("halfcheetah", "l1-mb-trpo", "paper", seeds=HELDOUT_SEEDS, stages=stages, **overrides))
-         for name, stages, overrides in heldout_jobs(choice)], root, budget)
+         for name, stages, overrides in heldout_jobs(choice)[: None if paper else 1]], root, budget)
 
 
 def _cells(at: list[dict]) -> str:
@@ -164,13 +165,14 @@ def main(argv=None) -> int:
     p.add_argument("--root", type=Path, default=Path("experiments/runs"))
     p.add_argument("--results", type=Path, default=Path("experiments/results"))
     p.add_argument("--budget", type=float, default=540.0, help="seconds; stops at a stage boundary after it")
+    p.add_argument("--no-paper", action="store_true", help="heldout: the chosen arm alone, not the paper preset after it")
     args = p.parse_args(argv)
     if args.what == "choose":
         choice = choose(args.root)
         print(json.dumps({k: v for k, v in choice.items() if k != "path"}))
         return 0
     if args.what == "heldout":
-        return heldout(args.root, args.budget)
+        return heldout(args.root, args.budget, paper=not args.no_paper)
     print(report(args.root, args.results))
     return 0
 
