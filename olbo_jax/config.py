@@ -23,14 +23,14 @@ from typing import Any
 import jax.numpy as jnp
 from flax import struct
 
-from olbo_jax.dynamics import NORMS
+from olbo_jax.norms import NORMS
 
 ALGOS = ("l1-mb-trpo", "l2-mb-trpo", "mse-mb-trpo", "mf-trpo", "olbo", "mb-trpo")
 PRESETS = ("paper", "quick", "smoke")
 # model-loss norm of each model-based algorithm (section 5: the three baselines differ only here);
 # ``mb-trpo`` takes its norms from ``Config.model_loss``, several of them in one program
 MODEL_NORM = {"l1-mb-trpo": "l1", "l2-mb-trpo": "l2", "mse-mb-trpo": "mse", "olbo": "l1"}
-MODEL_LOSSES = NORMS  # the model loss norms, in the order HParams.model_loss indexes (dynamics.error_norm)
+MODEL_LOSSES = NORMS  # the model loss norms, in the order HParams.model_loss indexes (olbo_jax.norms)
 
 SWEEPABLE = (
     "model_lr",

@@ -56,6 +56,7 @@ import optax
 from flax import struct
 
 from olbo_jax import buffer as buffer_lib
+from olbo_jax.norms import NORMS
 from olbo_jax.rollout import Transition
 
 PyTree = Any
@@ -65,7 +66,6 @@ PolicyFn = Callable[[PyTree, jax.Array, jax.Array], jax.Array]
 # reward_fn(obs [..., obs_dim], action [..., act_dim], next_obs [..., obs_dim]) -> reward [...]
 RewardFn = Callable[[jax.Array, jax.Array, jax.Array], jax.Array]
 
-NORMS = ("mse", "l2", "l1")
 MEMBER_MODES = ("random", "fixed")
 
 
