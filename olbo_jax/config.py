@@ -1,4 +1,4 @@
-"""Run configuration: frozen dataclasses, the ``paper`` and ``smoke`` presets, validation.
+"""Run configuration: frozen dataclasses, the ``paper``, ``quick`` and ``smoke`` presets, validation.
 
 Two kinds of field (STYLE.md, item 3):
 
@@ -8,8 +8,13 @@ Two kinds of field (STYLE.md, item 3):
   run trains every combination of them with every seed, vmapped in one compiled program. Inside the
   program they are the traced leaves of :class:`HParams`.
 
+Each field is declared once, in :class:`Config`, with what it is, its valid range, whether it is
+sweepable and every preset's value; :data:`SWEEPABLE`, :class:`HParams`, :func:`preset_values`,
+:func:`validate` and the command line's ``--help`` (:func:`help_text`) are read off those declarations.
+
 The ``paper`` preset is appendix E of the paper (E.3 architectures, E.4.1 data collection, E.4.2 model
-learning, E.4.3 TRPO); ``smoke`` shrinks every size so a CPU finishes a run, compile included, in about a
+learning, E.4.3 TRPO) and is :class:`Config`'s defaults; ``quick`` is a CPU run that visibly learns in
+about two minutes; ``smoke`` shrinks every size so a CPU finishes a run, compile included, in about a
 minute.
 """
 
@@ -18,7 +23,7 @@ from __future__ import annotations
 import dataclasses
 import itertools
 import math
-from typing import Any
+from typing import Any, Callable, NamedTuple
 
 import jax.numpy as jnp
 from flax import struct
@@ -26,125 +31,213 @@ from flax import struct
 from olbo_jax.norms import NORMS
 
 ALGOS = ("l1-mb-trpo", "l2-mb-trpo", "mse-mb-trpo", "mf-trpo", "olbo", "mb-trpo")
-PRESETS = ("paper", "quick", "smoke")
 # model-loss norm of each model-based algorithm (section 5: the three baselines differ only here);
 # ``mb-trpo`` takes its norms from ``Config.model_loss``, several of them in one program
 MODEL_NORM = {"l1-mb-trpo": "l1", "l2-mb-trpo": "l2", "mse-mb-trpo": "mse", "olbo": "l1"}
 MODEL_LOSSES = NORMS  # the model loss norms, in the order HParams.model_loss indexes (olbo_jax.norms)
 
-SWEEPABLE = (
-    "model_lr",
-    "max_kl",
-    "discount",
-    "gae_lambda",
-    "cg_damping",
-    "ou_theta",
-    "ou_sigma",
-    "kl_radius",
-    "dg_coef",
-    "dg_critic_lr",
-    "dg_tau",
-    "dg_max_weight",
-    "olbo_model_kl_weight",
-    "imagine_obs_bound",
-)
+# what each preset is for (``olbo train --help``). A preset is declared by its line here and its values
+# beside the fields it changes (``_field``'s keywords); everything else reads them from there
+PRESET_ABOUT = {
+    "paper": "appendix E of the paper",
+    # on 2 cores: the paper's algorithm and stage at a tenth of its sizes, episodes of 100 steps (the README's
+    # first command)
+    "quick": "a CPU run that learns in about two minutes",
+    "smoke": "tiny sizes, for tests",
+}
+PRESETS = tuple(PRESET_ABOUT)  # the first is Config's defaults
 
 
 class ConfigError(ValueError):
     """A config value that cannot run; the message names the field."""
 
 
+# --- field declarations --------------------------------------------------------------------------------
+
+
+class Range(NamedTuple):
+    """The values :func:`validate` accepts for a field (each value, for a sweepable one).
+
+    ``text`` completes "must be ..." in both the error and ``--help``; ``ok`` tests one value.
+    """
+
+    text: str
+    ok: Callable[[Any], bool]
+
+
+_POSITIVE = Range("positive", lambda v: v > 0)
+_ABOVE_0 = Range("> 0", lambda v: v > 0)
+_AT_LEAST_0 = Range(">= 0", lambda v: v >= 0)
+_UNIT = Range("in [0, 1]", lambda v: 0 <= v <= 1)
+
+
+class PerEnv(NamedTuple):
+    """A preset's value that depends on the env: ``PerEnv(150, {"swimmer": 60})``; other envs get ``default``."""
+
+    default: Any
+    envs: dict[str, Any]
+
+    def get(self, env: str) -> Any:
+        return self.envs.get(env, self.default)
+
+
+def _field(default: Any, help: str, *, range: Range | None = None, sweepable: bool = False, **presets: Any):
+    """A :class:`Config` field with everything said of it in one place.
+
+    Args:
+      default: the ``paper`` preset's value, which is the dataclass default (a :class:`PerEnv`: its
+        ``default``; the paper's per-env values then come from :func:`preset_values`).
+      help: what the field is, for ``--help``.
+      range: what :func:`validate` accepts, if more than the field's type says.
+      sweepable: the field is a tuple of values, a traced leaf of :class:`HParams` (:data:`SWEEPABLE`).
+      presets: the other presets' values (``quick=12, smoke=2``), plain or :class:`PerEnv`; a preset that
+        does not name the field keeps the paper's value.
+    """
+    unknown = sorted(set(presets) - set(PRESETS[1:]))
+    if unknown:  # a misspelt preset would silently set nothing
+        raise TypeError(f"unknown preset(s) {', '.join(unknown)}; known presets: {', '.join(PRESETS)}")
+    metadata = {"help": help, "range": range, "sweepable": sweepable, "presets": {PRESETS[0]: default, **presets}}
+    return dataclasses.field(default=default.default if isinstance(default, PerEnv) else default, metadata=metadata)
+
+
+def _sweepable(default: float, help: str, range: Range) -> Any:
+    """A sweepable field: its default is a single value."""
+    return _field((default,), help, range=range, sweepable=True)
+
+
 @dataclasses.dataclass(frozen=True)
 class Config:
     """Everything a run needs. Sizes are static; :data:`SWEEPABLE` fields are tuples of values."""
 
-    env: str = "halfcheetah"
-    # physics engine (olbo_jax.envs.physics): jax, warp, mujoco, or auto (Warp on a CUDA GPU with warp-lang,
-    # else C MuJoCo); make_config resolves auto, so config.json names the engine that ran
-    physics: str = "auto"
-    algo: str = "l1-mb-trpo"
-    preset: str = "paper"
-    seeds: tuple[int, ...] = (0,)
-    stages: int = 20
+    env: str = _field("halfcheetah", "the task (olbo_jax.envs)")
+    # make_config resolves auto, so config.json names the engine that ran
+    physics: str = _field(
+        "auto",
+        "the physics engine: warp (MJX's Warp implementation: CUDA GPUs, needs warp-lang, pip install "
+        '".[gpu]"), mujoco (C MuJoCo on host threads: the fast one on a CPU), jax (MJX\'s JAX implementation), '
+        "auto (warp on a CUDA GPU with warp-lang, else mujoco); config.json names the one that ran",
+    )
+    algo: str = _field("l1-mb-trpo", "the algorithm")
+    preset: str = _field("paper", "the preset, whose values stand wherever no option is given")
+    seeds: tuple[int, ...] = _field((0,), "the seeds, each trained with every hyperparameter combination")
+    stages: int = _field(20, "stages of collecting, fitting the model and improving the policy (section 5)",
+                         range=_POSITIVE, quick=12, smoke=2)
 
     # data collection (E.4.1)
-    episodes_per_stage: int = 150
-    episode_length: int = 200
-    buffer_stages: int = 5
-    eval_episodes: int = 10
-    # evaluate each stage's policy inside the next stage's collection scan (stage.py): one 200-step scan a
-    # stage fewer; row k's eval_return is then the policy at the start of stage k, trained on
-    # eval_env_steps = k * episodes_per_stage * episode_length steps, and the final policy's is in
-    # final_eval.jsonl. Model-based algorithms only
-    eval_with_collect: bool = False
+    episodes_per_stage: int = _field(PerEnv(150, {"swimmer": 60}), "real exploration episodes a stage collects (E.4.1)",
+                                     range=_POSITIVE, quick=10, smoke=4)
+    episode_length: int = _field(200, "steps of a real episode (E.4.1)", range=_POSITIVE, quick=100, smoke=20)
+    buffer_stages: int = _field(5, "stages of data the FIFO replay buffer keeps (E.4.1)", range=_POSITIVE)
+    eval_episodes: int = _field(10, "real episodes of the policy's mean action that evaluate it each stage",
+                                range=_POSITIVE, quick=5, smoke=2)
+    # one 200-step scan a stage fewer; row k's eval_env_steps = k * episodes_per_stage * episode_length
+    eval_with_collect: bool = _field(
+        False,
+        "evaluate each stage's policy inside the next stage's collection scan (model-based algorithms only): "
+        "row k's eval_return is then the policy at the start of stage k, and the final policy's is in "
+        "final_eval.jsonl",
+    )
 
     # dynamics model (E.3, E.4.2)
-    ensemble_size: int = 5
-    model_hidden: tuple[int, ...] = (500, 500)
-    model_batch_size: int = 512
-    model_epochs_first_stage: float = 40.0
-    model_loss_horizon: int = 1
-    update_normaliser_every_stage: bool = False
-    imagine_member: str = "random"
+    ensemble_size: int = _field(5, "members of the dynamics model's ensemble (E.3)", range=_POSITIVE, quick=3, smoke=2)
+    model_hidden: tuple[int, ...] = _field((500, 500), "each member's hidden layer sizes (E.3)",
+                                           quick=(64, 64), smoke=(32, 32))
+    model_batch_size: int = _field(512, "each member's minibatch in model fitting (E.4.2)", range=_POSITIVE,
+                                   quick=128, smoke=32)
+    model_epochs_first_stage: float = _field(
+        40.0, "model epochs at stage 1; stage n fits 40 / min(n, 5) epochs of its larger buffer, the same steps "
+        "(E.4.2)",
+        range=_POSITIVE, quick=20.0, smoke=4.0,
+    )
+    model_loss_horizon: int = _field(1, "H of the model's H-step loss (section 4.1; 1: the one-step loss)",
+                                     range=_POSITIVE)
+    update_normaliser_every_stage: bool = _field(
+        False, "recompute the model's input normaliser at every fit, not from the first stage's data alone (E.4.2)")
+    imagine_member: str = _field(
+        "random", "the member an imagined step takes: random (a fresh draw each step, as ME-TRPO) or fixed (one "
+        "draw per trajectory)")
 
     # policy and TRPO (E.3, E.4.3)
-    policy_hidden: tuple[int, ...] = (32, 32)
-    trpo_iters_per_stage: int = 100
-    trpo_batch_size: int = 4000
-    imagine_horizon: int = 200
-    cg_iters: int = 10
-    max_backtracks: int = 15
+    policy_hidden: tuple[int, ...] = _field((32, 32), "the Gaussian policy's hidden layer sizes (E.3)", smoke=(16, 16))
+    trpo_iters_per_stage: int = _field(100, "TRPO steps a stage takes on imagined data (E.4.3)", range=_POSITIVE,
+                                       quick=20, smoke=3)
+    trpo_batch_size: int = _field(4000, "imagined samples of a TRPO step (E.4.3)", range=_POSITIVE,
+                                  quick=2000, smoke=80)
+    imagine_horizon: int = _field(200, "steps of an imagined trajectory (E.4.3)", range=_POSITIVE,
+                                  quick=100, smoke=20)
+    cg_iters: int = _field(10, "conjugate-gradient iterations of a natural gradient (E.4.3)", range=_POSITIVE, smoke=5)
+    max_backtracks: int = _field(15, "line-search backtracks of a TRPO step (E.4.3)", range=_POSITIVE, smoke=5)
 
-    # OLBO (section 5, appendix E.1): warm start, then the alternation of model steps and joint TRPO steps
-    warmup_stages: int = 3  # stages of L1-MB-TRPO before the joint phase ("9e4 steps", section 5)
-    olbo_model_steps: int = 40  # L1 model steps on real data per round
-    olbo_trpo_steps: int = 10  # TRPO steps on pi~ = (pi, M) per round
-    olbo_trpo_iters_per_stage: int = 800  # TRPO steps of a joint stage in all (80 rounds)
-    olbo_policy_kl: bool = False  # also enforce d_KL(pi, pi_k) <= kl_radius, eq. (4.3) (the paper drops it)
-    # the joint step's natural gradient by one CG per block, the policy's and the model's (trpo.py), the
-    # default: with it OLBO ends HalfCheetah's 720k steps at 746 +- 57 against L1-MB-TRPO's
-    # 555 +- 124, the paper's claim (p = 0.034). false: one shared CG over pi~ (rllab's TRPO on the augmented
-    # policy), whose 10 iterations fit the 1.3M-parameter model's curvature and give the model 99.97 % of
-    # each step: OLBO then ends at 160 +- 114, the claim reversed (p = 0.002; docs/experiments/olbo-block-cg.md). A
+    # OLBO (section 5, appendix E.1): warm start, then the alternation of model steps and joint TRPO steps.
+    # smoke: OLBO reaches its joint phase at the second stage
+    warmup_stages: int = _field(3, 'olbo: stages of L1-MB-TRPO before the joint phase ("9e4 steps", section 5)',
+                                range=_AT_LEAST_0, smoke=1)
+    olbo_model_steps: int = _field(40, "olbo: L1 model steps on real data per round", range=_POSITIVE,
+                                   quick=10, smoke=2)
+    olbo_trpo_steps: int = _field(10, "olbo: TRPO steps on pi~ = (pi, M) per round", range=_POSITIVE,
+                                  quick=5, smoke=2)
+    olbo_trpo_iters_per_stage: int = _field(800, "olbo: TRPO steps of a joint stage in all (800: 80 rounds)",
+                                            range=_POSITIVE, quick=20, smoke=4)
+    olbo_policy_kl: bool = _field(
+        False, "olbo: also enforce d_KL(pi, pi_k) <= kl-radius, eq. (4.3) (the paper drops it)")
+    # the measured reason is docs/experiments/olbo-block-cg.md (p = 0.034 for the claim with block CG; p = 0.002
+    # for it reversed with the shared CG, whose 10 iterations fit the 1.3M-parameter model's curvature). A
     # config.json without the field ran with the shared CG, the default then (Config.from_json)
-    olbo_block_cg: bool = True
-    model_std_init: float = 0.1  # initial std of pi~'s model noise, in normalised-delta units
+    olbo_block_cg: bool = _field(
+        True,
+        "olbo's joint TRPO step solves its natural gradient by one CG per block (policy, model); false: by one "
+        "shared CG over pi~ = (pi, M) (rllab's TRPO on the augmented policy), which gives the model 99.97 % of "
+        "each step and reverses the paper's claim: at HalfCheetah's 720k steps OLBO ends at 160 +- 114 against "
+        "L1-MB-TRPO's 555 +- 124, with block CG at 746 +- 57",
+    )
+    model_std_init: float = _field(0.1, "olbo: initial std of pi~'s model noise, in normalised-delta units",
+                                   range=Range("> 0", lambda v: math.isfinite(v) and v > 0))
 
     # the critic of the discrepancy bound D^G (eq. (4.8), E.3); off while every dg_coef is 0
-    dg_critic_hidden: tuple[int, ...] = (100, 100)  # E.3
-    dg_critic_stages: int = 3  # the critic trains in stages < this, then is frozen and D^G joins the loss
-    dg_critic_steps: int = 1  # TD(0) steps per imagined TRPO batch
+    dg_critic_hidden: tuple[int, ...] = _field((100, 100), "the D^G critic's hidden layer sizes (E.3)")
+    # smoke: frozen after the first stage
+    dg_critic_stages: int = _field(3, "the D^G critic trains in stages before this one, then is frozen and D^G "
+                                   "joins the model loss", range=_AT_LEAST_0, smoke=1)
+    dg_critic_steps: int = _field(1, "the D^G critic's TD(0) steps per imagined TRPO batch", range=_POSITIVE)
 
-    # mb-trpo only: the model losses it trains, each with every seed and hyperparameter, in one program
-    # (the three baselines of section 5 share everything but this, collection and evaluation included)
-    model_loss: tuple[str, ...] = ()
+    # the three baselines of section 5 share everything but this, collection and evaluation included
+    model_loss: tuple[str, ...] = _field(
+        (), f"mb-trpo only: one or more of {', '.join(MODEL_LOSSES)}, every one trained with every seed in one "
+        "program (the three MB-TRPO baselines at the cost of about one)")
 
     # sweepable numeric hyperparameters
-    model_lr: tuple[float, ...] = (1e-3,)
-    max_kl: tuple[float, ...] = (0.01,)
-    discount: tuple[float, ...] = (0.99,)
-    gae_lambda: tuple[float, ...] = (1.0,)
-    cg_damping: tuple[float, ...] = (1e-5,)
-    ou_theta: tuple[float, ...] = (0.15,)
-    ou_sigma: tuple[float, ...] = (0.3,)
-    kl_radius: tuple[float, ...] = (0.1,)  # delta of eqs. (4.3), (4.8); sqrt(max_kl): one TRPO step's KL
-    dg_coef: tuple[float, ...] = (0.0,)  # weight of D^G in the model loss (the paper: 1e-3); 0 is off
-    dg_critic_lr: tuple[float, ...] = (1e-3,)  # Adam, DDPG's critic rate
-    dg_tau: tuple[float, ...] = (1e-5,)  # target soft update: DDPG's 1e-3, 100 times slower (section 5)
-    # w of the model loss's D^G = kappa eps_1 + w kappa^2 delta eps_max: 1 is eq. (4.8); 0 leaves the mean
-    # term alone, an ablation (docs/experiments/dg-bounded.md)
-    dg_max_weight: tuple[float, ...] = (1.0,)
-    # w of OLBO's joint trust region KL(pi_old || pi) + w KL(M_old || M) <= max_kl (augmented.trpo_objectives):
-    # 1 is the KL of pi~ itself (the paper); with olbo_block_cg a larger w moves the model less per step and
-    # leaves the policy more of it (docs/experiments/olbo-block-cg.md); with the shared CG it starves the policy further
-    olbo_model_kl_weight: tuple[float, ...] = (1.0,)
-    # imagined states clipped to the model's obs mean +- this many stds (dynamics.bound_obs); 0 is the
-    # paper's: unbounded, where a few trajectories can diverge (docs/experiments/obs-bound.md)
-    imagine_obs_bound: tuple[float, ...] = (0.0,)
+    model_lr: tuple[float, ...] = _sweepable(1e-3, "the model's Adam learning rate (E.4.2)", _ABOVE_0)
+    max_kl: tuple[float, ...] = _sweepable(0.01, "TRPO's step size: the KL of one step (E.4.3)", _ABOVE_0)
+    discount: tuple[float, ...] = _sweepable(0.99, "the discount gamma", Range("in (0, 1)", lambda v: 0 < v < 1))
+    gae_lambda: tuple[float, ...] = _sweepable(1.0, "GAE's lambda of the policy's advantages", _UNIT)
+    cg_damping: tuple[float, ...] = _sweepable(1e-5, "damping of the Fisher-vector products", _AT_LEAST_0)
+    ou_theta: tuple[float, ...] = _sweepable(0.15, "the exploration's Ornstein-Uhlenbeck mean reversion", _ABOVE_0)
+    ou_sigma: tuple[float, ...] = _sweepable(0.3, "the exploration's Ornstein-Uhlenbeck noise scale", _AT_LEAST_0)
+    # 0.1 = sqrt(max_kl): the KL of one TRPO step
+    kl_radius: tuple[float, ...] = _sweepable(0.1, "delta of eqs. (4.3), (4.8): the trust region's radius", _ABOVE_0)
+    dg_coef: tuple[float, ...] = _sweepable(0.0, "weight of D^G in the model loss (the paper: 1e-3); 0 is off",
+                                            _AT_LEAST_0)
+    dg_critic_lr: tuple[float, ...] = _sweepable(1e-3, "the D^G critic's Adam learning rate (DDPG's critic rate)",
+                                                 _ABOVE_0)
+    dg_tau: tuple[float, ...] = _sweepable(
+        1e-5, "the D^G critic's target soft update: DDPG's 1e-3, 100 times slower (section 5)", _UNIT)
+    # docs/experiments/dg-bounded.md
+    dg_max_weight: tuple[float, ...] = _sweepable(
+        1.0, "w of the model loss's D^G = kappa eps_1 + w kappa^2 delta eps_max: 1 is eq. (4.8); 0 leaves the mean "
+        "term alone, an ablation", _AT_LEAST_0)
+    # augmented.trpo_objectives; docs/experiments/olbo-block-cg.md
+    olbo_model_kl_weight: tuple[float, ...] = _sweepable(
+        1.0, "w of olbo's joint trust region KL(pi_old || pi) + w KL(M_old || M) <= max-kl: 1 is the KL of pi~ "
+        "itself (the paper); with olbo-block-cg a larger w moves the model less per step and leaves the policy "
+        "more of it; with the shared CG it starves the policy further", _ABOVE_0)
+    # dynamics.bound_obs; docs/experiments/obs-bound.md
+    imagine_obs_bound: tuple[float, ...] = _sweepable(
+        0.0, "imagined states clipped to the model's obs mean +- this many stds; 0 is the paper's: unbounded, "
+        "where a few trajectories can diverge", Range(">= 0 (0: no bound)", lambda v: v >= 0))
 
     # host loop
-    checkpoint_every: int = 1
-    keep_checkpoints: int = 3
+    checkpoint_every: int = _field(1, "save a checkpoint every this many stages", range=_POSITIVE)
+    keep_checkpoints: int = _field(3, "the latest checkpoints kept", range=_POSITIVE)
 
     def to_json(self) -> dict[str, Any]:
         return {f.name: (list(v) if isinstance(v := getattr(self, f.name), tuple) else v) for f in dataclasses.fields(self)}
@@ -230,25 +323,19 @@ class Config:
         return len(self.seeds) * len(self.model_losses) * math.prod(len(getattr(self, n)) for n in SWEEPABLE)
 
 
-@struct.dataclass
-class HParams:
-    """The traced numeric hyperparameters of one run (leading ``[R]`` axis when vmapped over a sweep)."""
+_FIELDS = {f.name: f for f in dataclasses.fields(Config)}
+SWEEPABLE = tuple(name for name, f in _FIELDS.items() if f.metadata["sweepable"])
 
-    model_lr: jnp.ndarray
-    max_kl: jnp.ndarray
-    discount: jnp.ndarray
-    gae_lambda: jnp.ndarray
-    cg_damping: jnp.ndarray
-    ou_theta: jnp.ndarray
-    ou_sigma: jnp.ndarray
-    kl_radius: jnp.ndarray
-    dg_coef: jnp.ndarray
-    dg_critic_lr: jnp.ndarray
-    dg_tau: jnp.ndarray
-    dg_max_weight: jnp.ndarray
-    olbo_model_kl_weight: jnp.ndarray
-    imagine_obs_bound: jnp.ndarray
-    model_loss: jnp.ndarray  # int32 index into MODEL_LOSSES; read only when Config.traced_model_loss
+# Generated rather than written out, which would be a second list of the sweepable fields to keep in step: a
+# float32 leaf per SWEEPABLE name in Config's order, then ``model_loss`` (int32). flax flattens the leaves in
+# this order, so it is the order of every vmapped input; a new sweepable field is one line in Config.
+HParams = struct.dataclass(type("HParams", (), {
+    "__module__": __name__,
+    "__doc__": "The traced numeric hyperparameters of one run (leading ``[R]`` axis when vmapped over a sweep): "
+               "one field per :data:`SWEEPABLE` name, then ``model_loss``, an int32 index into "
+               ":data:`MODEL_LOSSES`, read only when ``Config.traced_model_loss``.",
+    "__annotations__": {**{name: jnp.ndarray for name in SWEEPABLE}, "model_loss": jnp.ndarray},
+}))
 
 
 def sweep_runs(config: Config) -> list[dict[str, Any]]:
@@ -275,64 +362,45 @@ def stack_hparams(runs: list[dict[str, Any]]) -> HParams:
                    model_loss=jnp.asarray(losses, jnp.int32))
 
 
-# --- presets -------------------------------------------------------------------------------------------
-
-_PAPER_EPISODES = {"swimmer": 60, "halfcheetah": 150, "noisy-halfcheetah": 150}  # E.4.1
-
-_SMOKE = dict(
-    stages=2,
-    episodes_per_stage=4,
-    episode_length=20,
-    eval_episodes=2,
-    ensemble_size=2,
-    model_hidden=(32, 32),
-    model_batch_size=32,
-    model_epochs_first_stage=4.0,
-    policy_hidden=(16, 16),
-    trpo_iters_per_stage=3,
-    trpo_batch_size=80,
-    imagine_horizon=20,
-    cg_iters=5,
-    max_backtracks=5,
-    # OLBO reaches its joint phase at the second stage; the D^G critic is frozen after the first
-    warmup_stages=1,
-    olbo_model_steps=2,
-    olbo_trpo_steps=2,
-    olbo_trpo_iters_per_stage=4,
-    dg_critic_stages=1,
-)
+# --- presets and help, read off the fields' declarations ------------------------------------------------
 
 
-# a CPU-sized run that visibly learns in about two minutes on 2 cores (the README's first command): the
-# paper's algorithm and stage at a tenth of its sizes, episodes of 100 steps
-_QUICK = dict(
-    stages=12,
-    episodes_per_stage=10,
-    episode_length=100,
-    eval_episodes=5,
-    ensemble_size=3,
-    model_hidden=(64, 64),
-    model_batch_size=128,
-    model_epochs_first_stage=20.0,
-    trpo_iters_per_stage=20,
-    trpo_batch_size=2000,
-    imagine_horizon=100,
-    warmup_stages=3,
-    olbo_model_steps=10,
-    olbo_trpo_steps=5,
-    olbo_trpo_iters_per_stage=20,
-)
+def _declared(name: str, preset: str, env: str) -> Any:
+    presets = _FIELDS[name].metadata["presets"]
+    value = presets.get(preset, presets[PRESETS[0]])
+    return value.get(env) if isinstance(value, PerEnv) else value
 
 
 def preset_values(preset: str, env: str) -> dict[str, Any]:
-    """The field values a preset sets for ``env`` (fields it does not name keep the defaults above)."""
-    if preset == "paper":
-        return {"episodes_per_stage": _PAPER_EPISODES.get(env, 150)}
-    if preset == "smoke":
-        return dict(_SMOKE)
-    if preset == "quick":
-        return dict(_QUICK)
-    raise ConfigError(f"unknown preset {preset!r}; known presets: {', '.join(PRESETS)}")
+    """The field values ``preset`` sets for ``env``: those that differ from :class:`Config`'s defaults.
+
+    The paper's episodes per stage depend on the env (E.4.1: swimmer 60, halfcheetah 150).
+    """
+    if preset not in PRESETS:
+        raise ConfigError(f"unknown preset {preset!r}; known presets: {', '.join(PRESETS)}")
+    declared = {name: _declared(name, preset, env) for name in _FIELDS}
+    return {name: value for name, value in declared.items() if value != _FIELDS[name].default}
+
+
+def _shown(value: Any) -> str:
+    if isinstance(value, PerEnv):
+        return f"{_shown(value.default)} ({', '.join(f'{env}: {_shown(v)}' for env, v in value.envs.items())})"
+    if isinstance(value, tuple):
+        return " ".join(map(str, value)) or "none"
+    return str(value)
+
+
+def help_text(name: str) -> str:
+    """What the field ``name`` is, its range, its default and the other presets' values, for ``--help``:
+    ``"real exploration episodes a stage collects (E.4.1); must be positive; default: 150 (swimmer: 60);
+    quick: 10; smoke: 4"``."""
+    meta = _FIELDS[name].metadata
+    parts = [meta["help"]]
+    if meta["range"] is not None:
+        parts.append(f"must be {meta['range'].text}")
+    presets = meta["presets"]
+    parts += [f"{'default' if p == PRESETS[0] else p}: {_shown(presets[p])}" for p in PRESETS if p in presets]
+    return "; ".join(parts)
 
 
 def make_config(env: str, algo: str, preset: str = "paper", **overrides: Any) -> Config:
@@ -344,8 +412,7 @@ def make_config(env: str, algo: str, preset: str = "paper", **overrides: Any) ->
         raise ConfigError(f"unknown env {env!r}; known envs: {', '.join(envs.names())}")
     if algo not in ALGOS:
         raise ConfigError(f"unknown algorithm {algo!r}; known algorithms: {', '.join(ALGOS)}")
-    fields = {f.name for f in dataclasses.fields(Config)}
-    unknown = sorted(set(overrides) - fields)
+    unknown = sorted(set(overrides) - set(_FIELDS))
     if unknown:
         raise ConfigError(f"unknown config field(s): {', '.join(unknown)}")
     values = {**preset_values(preset, env), **{k: v for k, v in overrides.items() if v is not None}}
@@ -364,64 +431,56 @@ def make_config(env: str, algo: str, preset: str = "paper", **overrides: Any) ->
     return config
 
 
+# --- validation -----------------------------------------------------------------------------------------
+
+
 def _require(ok: bool, field: str, message: str) -> None:
     if not ok:
         raise ConfigError(f"{field.replace('_', '-')}: {message}")
 
 
+def _is_number(v: Any) -> bool:
+    return isinstance(v, (int, float)) and not isinstance(v, bool)
+
+
 def validate(config: Config) -> None:
-    """Raises :class:`ConfigError` naming the first field that cannot run. Nothing compiles before this."""
-    for f in dataclasses.fields(Config):
+    """Raises :class:`ConfigError` naming the first field that cannot run. Nothing compiles before this.
+
+    In turn: each field's type, each field's :class:`Range`, the shapes of seeds and layer sizes, the
+    constraints between fields, then the algorithm's own (:func:`_validate_algorithm`).
+    """
+    for f in _FIELDS.values():
         value = getattr(config, f.name)
         if f.type in ("int", int):
             _require(isinstance(value, int) and not isinstance(value, bool), f.name, f"expected an integer, got {value!r}")
         if f.type in ("float", float):
-            _require(isinstance(value, (int, float)) and not isinstance(value, bool), f.name, f"expected a number, got {value!r}")
+            _require(_is_number(value), f.name, f"expected a number, got {value!r}")
         if f.type in ("bool", bool):
             _require(isinstance(value, bool), f.name, f"expected true or false, got {value!r}")
-    positive = (
-        "stages", "episodes_per_stage", "episode_length", "buffer_stages", "eval_episodes", "ensemble_size",
-        "model_batch_size", "model_loss_horizon", "trpo_iters_per_stage", "trpo_batch_size",
-        "imagine_horizon", "cg_iters", "max_backtracks", "checkpoint_every", "keep_checkpoints",
-        "olbo_model_steps", "olbo_trpo_steps", "olbo_trpo_iters_per_stage", "dg_critic_steps",
-    )
-    for name in positive:
-        _require(getattr(config, name) > 0, name, f"must be positive, got {getattr(config, name)}")
-    _require(config.model_epochs_first_stage > 0, "model_epochs_first_stage", "must be positive")
+    for f in _FIELDS.values():
+        if f.metadata["range"] is None:
+            continue
+        ok, text = f.metadata["range"].ok, f.metadata["range"].text
+        values = getattr(config, f.name)
+        if f.metadata["sweepable"]:
+            _require(len(values) > 0, f.name, "at least one value")
+            for v in values:
+                _require(_is_number(v) and math.isfinite(v), f.name, f"expected a number, got {v!r}")
+        for v in values if f.metadata["sweepable"] else (values,):
+            _require(ok(v), f.name, f"must be {text}, got {v}")
     _require(len(config.seeds) > 0, "seeds", "at least one seed")
     _require(len(set(config.seeds)) == len(config.seeds), "seeds", "seeds must be distinct")
     for s in config.seeds:
         _require(isinstance(s, int) and not isinstance(s, bool) and 0 <= s < 2**31, "seeds", f"seeds are integers in [0, 2^31), got {s!r}")
-    _require(
-        config.is_model_based or not config.eval_with_collect,
-        "eval_with_collect", "mf-trpo has no collection phase to evaluate in (it collects inside its TRPO steps)",
-    )
-    _require(
-        config.is_model_based or all(v == 0 for v in config.dg_coef),
-        "dg_coef", "the discrepancy loss needs a model-based algorithm, not mf-trpo",
-    )
-    for name in ("warmup_stages", "dg_critic_stages"):
-        _require(getattr(config, name) >= 0, name, f"must be >= 0, got {getattr(config, name)}")
+    for name in ("model_hidden", "policy_hidden", "dg_critic_hidden"):
+        sizes = getattr(config, name)
+        _require(len(sizes) > 0 and all(isinstance(h, int) and h > 0 for h in sizes), name, f"positive layer sizes, got {sizes}")
+    _require(config.imagine_member in ("random", "fixed"), "imagine_member", "one of random, fixed")
     _require(
         config.olbo_trpo_iters_per_stage % config.olbo_trpo_steps == 0,
         "olbo_trpo_iters_per_stage",
         f"must be a multiple of olbo-trpo-steps ({config.olbo_trpo_steps}), got {config.olbo_trpo_iters_per_stage}",
     )
-    _require(
-        math.isfinite(config.model_std_init) and config.model_std_init > 0,
-        "model_std_init", f"must be > 0, got {config.model_std_init}",
-    )
-    for name in ("model_hidden", "policy_hidden", "dg_critic_hidden"):
-        sizes = getattr(config, name)
-        _require(len(sizes) > 0 and all(isinstance(h, int) and h > 0 for h in sizes), name, f"positive layer sizes, got {sizes}")
-    _require(config.imagine_member in ("random", "fixed"), "imagine_member", "one of random, fixed")
-    if config.algo == "mb-trpo":
-        _require(len(config.model_loss) > 0, "model_loss", f"mb-trpo needs one or more of {', '.join(MODEL_LOSSES)}")
-        for v in config.model_loss:
-            _require(v in MODEL_LOSSES, "model_loss", f"one of {', '.join(MODEL_LOSSES)}, got {v!r}")
-        _require(len(set(config.model_loss)) == len(config.model_loss), "model_loss", "losses must be distinct")
-    else:
-        _require(not config.model_loss, "model_loss", f"only mb-trpo takes it, not {config.algo}")
     _require(
         config.trpo_batch_size % config.imagine_horizon == 0,
         "trpo_batch_size",
@@ -432,25 +491,23 @@ def validate(config: Config) -> None:
         "model_loss_horizon",
         f"at most episode-length ({config.episode_length})",
     )
-    ranges = {
-        "model_lr": (lambda v: v > 0, "> 0"),
-        "max_kl": (lambda v: v > 0, "> 0"),
-        "discount": (lambda v: 0 < v < 1, "in (0, 1)"),
-        "gae_lambda": (lambda v: 0 <= v <= 1, "in [0, 1]"),
-        "cg_damping": (lambda v: v >= 0, ">= 0"),
-        "ou_theta": (lambda v: v > 0, "> 0"),
-        "ou_sigma": (lambda v: v >= 0, ">= 0"),
-        "kl_radius": (lambda v: v > 0, "> 0"),
-        "dg_coef": (lambda v: v >= 0, ">= 0"),
-        "dg_critic_lr": (lambda v: v > 0, "> 0"),
-        "dg_tau": (lambda v: 0 <= v <= 1, "in [0, 1]"),
-        "dg_max_weight": (lambda v: v >= 0, ">= 0"),
-        "olbo_model_kl_weight": (lambda v: v > 0, "> 0"),
-        "imagine_obs_bound": (lambda v: v >= 0, ">= 0 (0: no bound)"),
-    }
-    for name, (ok, text) in ranges.items():
-        values = getattr(config, name)
-        _require(len(values) > 0, name, "at least one value")
-        for v in values:
-            _require(isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v), name, f"expected a number, got {v!r}")
-            _require(ok(v), name, f"must be {text}, got {v}")
+    _validate_algorithm(config)
+
+
+def _validate_algorithm(config: Config) -> None:
+    """The rules that depend on ``config.algo``."""
+    _require(
+        config.is_model_based or not config.eval_with_collect,
+        "eval_with_collect", "mf-trpo has no collection phase to evaluate in (it collects inside its TRPO steps)",
+    )
+    _require(
+        config.is_model_based or all(v == 0 for v in config.dg_coef),
+        "dg_coef", "the discrepancy loss needs a model-based algorithm, not mf-trpo",
+    )
+    if config.algo == "mb-trpo":
+        _require(len(config.model_loss) > 0, "model_loss", f"mb-trpo needs one or more of {', '.join(MODEL_LOSSES)}")
+        for v in config.model_loss:
+            _require(v in MODEL_LOSSES, "model_loss", f"one of {', '.join(MODEL_LOSSES)}, got {v!r}")
+        _require(len(set(config.model_loss)) == len(config.model_loss), "model_loss", "losses must be distinct")
+    else:
+        _require(not config.model_loss, "model_loss", f"only mb-trpo takes it, not {config.algo}")
