@@ -59,19 +59,20 @@ def _boolean(text: str) -> bool:
 
 # fields with their own options (or none) in ``olbo train``
 _EXPLICIT = ("env", "algo", "preset", "seeds", "stages")
-# what a field's help says before its default, where the name alone does not (the measured reason: config.py)
-_HELP = {
-    "olbo_block_cg": "olbo's joint TRPO step solves its natural gradient by one CG per block (policy, model); "
-                     "false: by one shared CG over pi~ = (pi, M) (rllab's TRPO on the augmented policy), which "
-                     "gives the model 99.97 %% of each step and reverses the paper's claim: at HalfCheetah's 720k "
-                     "steps OLBO ends at 160 +- 114 against L1-MB-TRPO's 555 +- 124, with block CG at 746 +- 57. ",
-}
 
-_PHYSICS_HELP = (
-    "the physics engine: warp (MJX's Warp implementation: CUDA GPUs, needs warp-lang, pip install "
-    '".[gpu]"), mujoco (C MuJoCo on host threads: the fast one on a CPU), jax (MJX\'s JAX implementation), '
-    "auto (default: warp on a CUDA GPU with warp-lang, else mujoco); config.json names the one that ran"
-)
+
+def _help(name: str) -> str:
+    """A config field's ``--help`` text (:func:`olbo_jax.config.help_text`), escaped for argparse."""
+    from olbo_jax import config as cfg
+
+    return cfg.help_text(name).replace("%", "%%")
+
+
+def _what(name: str) -> str:
+    """What a config field is, without its range and defaults, escaped for argparse."""
+    from olbo_jax import config as cfg
+
+    return cfg.Config.__dataclass_fields__[name].metadata["help"].replace("%", "%%")
 
 
 def _add_config_options(parser: argparse.ArgumentParser) -> None:
@@ -80,11 +81,10 @@ def _add_config_options(parser: argparse.ArgumentParser) -> None:
     from olbo_jax.envs import physics
 
     paper = cfg.Config()
-    others = {name: cfg.preset_values(name, "halfcheetah") for name in ("quick", "smoke")}
-    paper_eps = cfg.preset_values("paper", "swimmer")["episodes_per_stage"]
     group = parser.add_argument_group(
         "config overrides",
-        "Every field of the config. Defaults are the paper preset's (appendix E); the quick and smoke presets' follow. "
+        f"Every field of the config. Defaults are the {cfg.PRESETS[0]} preset's (appendix E); the "
+        f"{' and '.join(cfg.PRESETS[1:])} presets' follow. "
         f"Sweepable hyperparameters ({', '.join(n.replace('_', '-') for n in cfg.SWEEPABLE)}) take several "
         "values: every combination trains with every seed, in one compiled program.",
     )
@@ -92,22 +92,13 @@ def _add_config_options(parser: argparse.ArgumentParser) -> None:
         if f.name in _EXPLICIT:
             continue
         default = getattr(paper, f.name)
-        shown = " ".join(map(str, default)) if isinstance(default, tuple) else default
-        if f.name == "episodes_per_stage":
-            shown = f"{default} (halfcheetah), {paper_eps} (swimmer)"
-        for name, values in others.items():
-            if f.name in values:
-                value = values[f.name]
-                shown = f"{shown}; {name}: {' '.join(map(str, value)) if isinstance(value, tuple) else value}"
-        kwargs: dict = {"default": None, "dest": f.name, "help": f"{_HELP.get(f.name, '')}default: {shown}"}
+        kwargs: dict = {"default": None, "dest": f.name, "help": _help(f.name)}
         if f.name == "physics":
-            kwargs.update(type=str, metavar="{" + ",".join(physics.ENGINES) + "}", help=_PHYSICS_HELP)
+            kwargs.update(type=str, metavar="{" + ",".join(physics.ENGINES) + "}")
         elif f.name in cfg.SWEEPABLE:
             kwargs.update(type=_number, nargs="+", metavar="X")
         elif f.name == "model_loss":
-            kwargs.update(type=str, nargs="+", metavar="NORM",
-                          help=f"mb-trpo only: one or more of {', '.join(cfg.MODEL_LOSSES)}, every one trained with "
-                               "every seed in one program (the three MB-TRPO baselines at the cost of about one)")
+            kwargs.update(type=str, nargs="+", metavar="NORM")
         elif isinstance(default, bool):  # the bare option is true: --eval-with-collect, --olbo-policy-kl false
             kwargs.update(type=_boolean, nargs="?", const=True, metavar="{true,false}")
         elif isinstance(default, tuple):
@@ -134,12 +125,16 @@ def _build_parser() -> argparse.ArgumentParser:
         "2 bad input (nothing written), 3 non-finite values (the last good checkpoint kept), 4 a write error, "
         "130 stopped by SIGINT/SIGTERM at a stage boundary (checkpoint saved; --resume continues).",
     )
-    train.add_argument("--env", default="halfcheetah", help=f"one of {', '.join(envs.names())} (default: halfcheetah)")
-    train.add_argument("--algo", default="l1-mb-trpo", help=f"one of {', '.join(cfg.ALGOS)} (default: l1-mb-trpo)")
-    train.add_argument("--preset", default="paper", help=f"one of {', '.join(cfg.PRESETS)} (default: paper; quick: a CPU "
-                       "run that learns in about two minutes; smoke: tiny sizes, for tests)")
-    train.add_argument("--seeds", type=_integer, nargs="+", default=[0], metavar="S", help="default: 0")
-    train.add_argument("--stages", type=_positive_int, default=None, metavar="N", help="default: 20; quick: 12; smoke: 2")
+    paper = cfg.Config()
+    train.add_argument("--env", default=paper.env,
+                       help=f"{_what('env')}: one of {', '.join(envs.names())} (default: {paper.env})")
+    train.add_argument("--algo", default=paper.algo,
+                       help=f"{_what('algo')}: one of {', '.join(cfg.ALGOS)} (default: {paper.algo})")
+    about = "; ".join(f"{name}: {text}" for name, text in cfg.PRESET_ABOUT.items())
+    train.add_argument("--preset", default=paper.preset,
+                       help=f"{_what('preset')}: one of {', '.join(cfg.PRESETS)} (default: {paper.preset}); {about}")
+    train.add_argument("--seeds", type=_integer, nargs="+", default=list(paper.seeds), metavar="S", help=_help("seeds"))
+    train.add_argument("--stages", type=_positive_int, default=None, metavar="N", help=_help("stages"))
     train.add_argument("--out", required=True, type=Path, metavar="DIR", help="the run folder")
     train.add_argument("--resume", action="store_true", help="continue the run in --out from its latest checkpoint")
     train.add_argument("--fused", action="store_true",
@@ -176,7 +171,8 @@ def _build_parser() -> argparse.ArgumentParser:
     demo.add_argument("--episodes", type=_positive_int, default=16, help="parallel episodes")
     demo.add_argument("--steps", type=_positive_int, default=50, help="steps per episode")
     demo.add_argument("--seed", type=int, default=0)
-    demo.add_argument("--physics", default="auto", metavar="{" + ",".join(envs.ENGINES) + "}", help=_PHYSICS_HELP)
+    demo.add_argument("--physics", default="auto", metavar="{" + ",".join(envs.ENGINES) + "}",
+                      help=_what("physics"))  # the formatter adds the default
     return parser
 
 
