@@ -69,7 +69,7 @@ def compiled_env(name: str, physics: str = "jax") -> CompiledEnv:
     return _CACHE[name, physics]
 
 
-@pytest.fixture(scope="session", params=["swimmer", "halfcheetah", "noisy-halfcheetah"])
+@pytest.fixture(scope="session", params=envs.names())
 def env_case(request) -> CompiledEnv:
     return compiled_env(request.param)
 

@@ -3,6 +3,8 @@ every engine against CPU MuJoCo's ``mj_step``)."""
 
 from __future__ import annotations
 
+import re
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -83,7 +85,7 @@ def test_noisy_entries_are_unit_gaussian_and_fresh():
 
 
 def test_unknown_env_names_the_known_ones():
-    with pytest.raises(ValueError, match=r"unknown env 'ant'.*halfcheetah.*swimmer"):
+    with pytest.raises(ValueError, match=re.escape(f"unknown env 'ant'; known envs: {', '.join(envs.names())}")):
         envs.make("ant")
 
 
