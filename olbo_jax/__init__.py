@@ -3,7 +3,8 @@
 Modules (one per concept of the paper): ``envs`` (the tasks), ``rollout`` (real MJX episodes with OU
 noise), ``buffer`` (FIFO replay), ``dynamics`` (the ensemble, the losses of section 4.1, ``fit``,
 ``imagine``), ``policy`` (Gaussian MLP, linear baseline), ``trpo`` (the natural-gradient step),
-``mf_trpo``, ``stage`` (the stage of section 5), ``sweep`` (vmap and sharding), ``config``, ``train``
+``mf_trpo``, ``stage`` (the stage of section 5), ``sweep`` (vmap and sharding), ``config`` (each field
+declared once: its help, range and presets' values), ``norms`` (the model losses' names), ``train``
 (the host loop), ``theory`` (sections 3-4 exactly on finite MDPs).
 
 The names below (and every module, by ``from olbo_jax import trpo`` etc.) are re-exported lazily, so ``import olbo_jax`` stays cheap (MJX loads on first use).
