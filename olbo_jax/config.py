@@ -124,7 +124,8 @@ class Config:
                          range=_POSITIVE, quick=12, smoke=2)
 
     # data collection (E.4.1)
-    episodes_per_stage: int = _field(PerEnv(150, {"swimmer": 60}), "real exploration episodes a stage collects (E.4.1)",
+    episodes_per_stage: int = _field(PerEnv(150, {"swimmer": 60}),
+                                     "real exploration episodes a stage collects (E.4.1)",
                                      range=_POSITIVE, quick=10, smoke=4)
     episode_length: int = _field(200, "steps of a real episode (E.4.1)", range=_POSITIVE, quick=100, smoke=20)
     buffer_stages: int = _field(5, "stages of data the FIFO replay buffer keeps (E.4.1)", range=_POSITIVE)
@@ -145,8 +146,8 @@ class Config:
     model_batch_size: int = _field(512, "each member's minibatch in model fitting (E.4.2)", range=_POSITIVE,
                                    quick=128, smoke=32)
     model_epochs_first_stage: float = _field(
-        40.0, "model epochs at stage 1; stage n fits 40 / min(n, 5) epochs of its larger buffer, the same steps "
-        "(E.4.2)",
+        40.0, "model epochs at the first stage; stage n fits this / min(n, 5) epochs of its larger buffer, the same "
+        "number of steps every stage (E.4.2)",
         range=_POSITIVE, quick=20.0, smoke=4.0,
     )
     model_loss_horizon: int = _field(1, "H of the model's H-step loss (section 4.1; 1: the one-step loss)",
