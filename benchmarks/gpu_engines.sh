@@ -57,8 +57,16 @@ while [ $# -gt 0 ]; do
                echo "rc $? wall $(python3 -c "import time; print(round(time.time() - $t0, 1))") s" | tee -a /tmp/runs/run200k-$pass.log
              done ;;
     joint) python3 -m benchmarks.joint_step ${JOINT_FLAGS:-} 2>&1 | tail -c 12000 > "$OUT/joint.log"; tail -c 1500 "$OUT/joint.log" ;;
-    h1000) python3 -m experiments.figures horizon1000 --root /tmp/runs/h1000 --jobs ${H1000_JOBS:-h1000-l1-mb-trpo h1000-olbo-block-cg} \
-             --budget $(budget 80) > /tmp/runs/h1000.log 2>&1; echo "rc $?" | tee -a /tmp/runs/h1000.log ;;
+    h1000) # the jobs one after the other, or with H1000_PARALLEL=1 each in its own process sharing the card
+           jobs=(${H1000_JOBS:-h1000-l1-mb-trpo h1000-olbo-block-cg}); b=$(budget 80)
+           if [ -n "${H1000_PARALLEL:-}" ]; then
+             for j in ${jobs[@]}; do
+               XLA_PYTHON_CLIENT_MEM_FRACTION=$(python3 -c "print(round(0.9 / ${#jobs[@]}, 2))") \
+                 python3 -m experiments.figures horizon1000 --root /tmp/runs/h1000 --jobs $j --budget $b > /tmp/runs/h1000-$j.log 2>&1 &
+             done; wait
+           else
+             python3 -m experiments.figures horizon1000 --root /tmp/runs/h1000 --jobs ${jobs[@]} --budget $b > /tmp/runs/h1000.log 2>&1
+           fi; echo "rc $?"; tail -n 2 /tmp/runs/h1000*.log ;;
     search) # arms ($SEARCH_JOBS, default all) in $SEARCH_PROCS processes (default 3), each a share of the card's memory
             procs=${SEARCH_PROCS:-3}; arms=(${SEARCH_JOBS:-$(python3 -c "from experiments.figures import FIGURES; print(' '.join(j[0] for j in FIGURES['h1000-search']))")})
             for ((p = 0; p < procs; p++)); do
