@@ -293,26 +293,15 @@ def imagine(
     Returns:
       ``(Transition [B, T, ...], member [B, T] int32)``; ``done`` is 1 at the last step (a time limit).
     """
-    if member_mode not in dynamics.MEMBER_MODES:
-        raise ValueError(f"member_mode must be one of {dynamics.MEMBER_MODES}, got {member_mode!r}")
-    chex.assert_rank(start_obs, 2)
-    batch = start_obs.shape[0]
     ensemble_size = jax.tree_util.tree_leaves(params.model)[0].shape[0]
-    key_member, key_scan = jax.random.split(key)
-    fixed = jax.random.randint(key_member, (batch,), 0, ensemble_size)
 
-    def step(obs, xs):
-        k, t = xs
-        k_pi, k_member, k_noise = jax.random.split(k, 3)
-        action = pol.sample(params.policy, obs_norm, obs, k_pi)
-        member = jax.random.randint(k_member, (batch,), 0, ensemble_size) if member_mode == "random" else fixed
+    def next_state(obs, action, member, k_noise):
         z, log_std = model_dist(params.model, model_normaliser, params.model_log_std, obs, action, member)
         z = z + jnp.exp(log_std) * jax.random.normal(k_noise, z.shape, z.dtype)
-        next_obs = obs + dynamics.denormalise_delta(model_normaliser, z)
-        state = dynamics.bound_obs(model_normaliser, next_obs, obs_bound)
-        done = jnp.full((batch,), t == horizon - 1, jnp.float32)
-        return state, (Transition(obs, action, reward_fn(obs, action, state), next_obs, done), member)
+        return obs + dynamics.denormalise_delta(model_normaliser, z)
 
-    _, (traj, members) = jax.lax.scan(step, start_obs, (jax.random.split(key_scan, horizon), jnp.arange(horizon)))
-    swap = lambda x: jnp.swapaxes(x, 0, 1)  # noqa: E731  [T, B] -> [B, T]
-    return jax.tree_util.tree_map(swap, traj), swap(members).astype(jnp.int32)
+    return dynamics.imagine_scan(
+        next_state, pol.policy_fn, (params.policy, obs_norm), reward_fn, model_normaliser, start_obs, key,
+        horizon=horizon, ensemble_size=ensemble_size, member_mode=member_mode, obs_bound=obs_bound,
+        keep_sample=True,
+    )

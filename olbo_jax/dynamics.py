@@ -496,6 +496,50 @@ def _gather_windows(data: Transition, start: jax.Array, horizon: int) -> Transit
     return jax.tree_util.tree_map(lambda d: d[idx], data)
 
 
+ExtraLoss = Callable[[Params, Normaliser, Transition], jax.Array]
+
+
+def adam_step(
+    params: Params,
+    opt_state: optax.OptState,
+    normaliser: Normaliser,
+    data: Transition,
+    start: jax.Array,
+    learning_rate: jax.Array | float,
+    *,
+    horizon: int,
+    norm: str | jax.Array,
+    extra_loss: ExtraLoss | None = None,
+) -> tuple[Params, optax.OptState, jax.Array]:
+    """One Adam step of the ensemble's loss on the windows of ``data`` that start at ``start`` (E.4.2).
+
+    The one model step of every caller: :func:`fit`'s steps and OLBO's model-learning steps
+    (:mod:`olbo_jax.olbo`). The callers draw their windows differently, so the draw is theirs: ``fit`` walks
+    each member's shuffled order of the eligible slots (an epoch visits each once), OLBO draws uniformly with
+    replacement; both give ``start [E, B]`` of slots of :func:`window_starts`.
+
+    Args:
+      data: the buffer's transitions, leaves ``[capacity, ...]``; start: ``[E, B]`` int, slot of each
+        member's sample; learning_rate: traced scalar.
+      horizon: ``H`` (static); norm: ``"mse"``, ``"l2"``, ``"l1"`` or a traced index (:func:`error_norm`).
+      extra_loss: ``(params, normaliser, batch [E, B, H, ...]) -> scalar`` added to the summed member
+        losses (the D^G term of eq. (4.8)); ``None`` adds nothing.
+    Returns:
+      ``(params, opt_state, losses [E])``, the losses before the step.
+    """
+    batch = _gather_windows(data, start, horizon)
+
+    def objective(p):
+        losses = model_loss(p, normaliser, batch, norm)
+        total = losses.sum() if extra_loss is None else losses.sum() + extra_loss(p, normaliser, batch)
+        return total, losses
+
+    grads, losses = jax.grad(objective, has_aux=True)(params)
+    updates, opt_state = _optimizer().update(grads, opt_state, params)
+    params = jax.tree_util.tree_map(lambda p, u: p - learning_rate * u, params, updates)
+    return params, opt_state, losses
+
+
 def _holdout_error(params: Params, normaliser: Normaliser, buf, config: DynamicsConfig, norm) -> jax.Array:
     """``[E]`` one-step loss (``norm``) over the valid held-out slots; NaN when there are none."""
     idx = np.nonzero(holdout_mask(config, buf.capacity))[0]
@@ -517,7 +561,7 @@ def fit(
     *,
     config: DynamicsConfig,
     num_steps: int,
-    extra_loss: Callable[[Params, Normaliser, Transition], jax.Array] | None = None,
+    extra_loss: ExtraLoss | None = None,
 ) -> tuple[DynamicsState, dict[str, jax.Array]]:
     """``num_steps`` Adam steps on the ensemble over the buffer's training slots (E.4.2).
 
@@ -554,23 +598,17 @@ def fit(
     eligible = window_starts(buf, config)
     num_eligible = jnp.maximum(eligible.sum(), 1)
     orders = _member_orders(key, eligible, config.ensemble_size)  # [E, capacity]
-    tx = _optimizer()
     norm = config.norm if hparams.norm_index is None else hparams.norm_index
     before = _holdout_error(state.params, normaliser, buf, config, norm)
-
-    def objective(params, batch):
-        losses = model_loss(params, normaliser, batch, norm)
-        total = losses.sum() if extra_loss is None else losses.sum() + extra_loss(params, normaliser, batch)
-        return total, losses
 
     def step(carry, k):
         params, opt_state = carry
         pos = (k * config.batch_size + jnp.arange(config.batch_size)) % num_eligible
         start = jnp.take_along_axis(orders, jnp.broadcast_to(pos, (config.ensemble_size, pos.shape[0])), 1)
-        batch = _gather_windows(buf.data, start, config.horizon_h)
-        grads, losses = jax.grad(objective, has_aux=True)(params, batch)
-        updates, opt_state = tx.update(grads, opt_state, params)
-        params = jax.tree_util.tree_map(lambda p, u: p - hparams.learning_rate * u, params, updates)
+        params, opt_state, losses = adam_step(
+            params, opt_state, normaliser, buf.data, start, hparams.learning_rate,
+            horizon=config.horizon_h, norm=norm, extra_loss=extra_loss,
+        )
         return (params, opt_state), losses
 
     (params, opt_state), losses = jax.lax.scan(
@@ -647,13 +685,62 @@ def imagine(
     Returns:
       :class:`Transition` with leaves ``[B, T, ...]``; ``done`` is 1 at the last step (a time limit).
     """
+    ensemble_size = jax.tree_util.tree_leaves(params)[0].shape[0]
+
+    def next_state(obs, action, members, k_noise):
+        model_action = action if action_bound is None else jnp.clip(action, -action_bound, action_bound)
+        z = ensemble_apply(params, normalise_inputs(normaliser, obs, model_action))  # [E, B, obs]
+        z = z[members, jnp.arange(obs.shape[0])]  # [B, obs], each trajectory's member
+        if not _is_static_zero(noise_std):  # a deterministic model skips the draw
+            z = z + noise_std * jax.random.normal(k_noise, z.shape, z.dtype)
+        return obs + denormalise_delta(normaliser, z)
+
+    traj, _ = imagine_scan(
+        next_state, policy_fn, policy_params, reward_fn, normaliser, start_obs, key, horizon=horizon,
+        ensemble_size=ensemble_size, member_mode=member_mode, obs_bound=obs_bound, keep_sample=False,
+    )
+    return traj
+
+
+# next_state(obs [B, obs_dim], action [B, act_dim], member [B] int, key) -> the model's next state [B, obs_dim]
+NextStateFn = Callable[[jax.Array, jax.Array, jax.Array, jax.Array], jax.Array]
+
+
+def imagine_scan(
+    next_state: NextStateFn,
+    policy_fn: PolicyFn,
+    policy_params: PyTree,
+    reward_fn: RewardFn,
+    normaliser: Normaliser,
+    start_obs: jax.Array,
+    key: jax.Array,
+    *,
+    horizon: int,
+    ensemble_size: int,
+    member_mode: str,
+    obs_bound: jax.Array | float,
+    keep_sample: bool,
+) -> tuple[Transition, jax.Array]:
+    """The imagined-rollout scan of every caller: :func:`imagine` (the ensemble's mean, or a fixed noise)
+    and :func:`olbo_jax.augmented.imagine` (``pi~``'s own samples, appendix E.1).
+
+    Each of the ``horizon`` steps of one ``lax.scan`` splits its key into (policy, member, noise), draws
+    ``a = policy_fn(policy_params, s, k_pi)``, a member per trajectory (a fresh uniform draw per step,
+    ``"random"``, or one per trajectory for the whole horizon, ``"fixed"``), the model's next state
+    ``next_state(s, a, member, k_noise)``, then bounds it (:func:`bound_obs`, ``obs_bound`` 0: none): the
+    reward ``reward_fn(s, a, s')`` and the next step see the bounded state. The transition's ``next_obs``
+    is the bounded state, or with ``keep_sample`` the model's sample itself (the action part of ``pi~``,
+    whose density the joint TRPO step takes).
+
+    Returns:
+      ``(Transition [B, T, ...], member [B, T] int32)``; ``done`` is 1 at the last step (a time limit).
+    """
     if member_mode not in MEMBER_MODES:
         raise ValueError(f"member_mode must be one of {MEMBER_MODES}, got {member_mode!r}")
     if horizon <= 0:
         raise ValueError(f"horizon must be positive, got {horizon}")
     chex.assert_rank(start_obs, 2)
     batch = start_obs.shape[0]
-    ensemble_size = jax.tree_util.tree_leaves(params)[0].shape[0]
     key_member, key_scan = jax.random.split(key)
     fixed_members = jax.random.randint(key_member, (batch,), 0, ensemble_size)
 
@@ -661,20 +748,17 @@ def imagine(
         k, t = xs
         k_pi, k_member, k_noise = jax.random.split(k, 3)
         action = policy_fn(policy_params, obs, k_pi)
-        model_action = action if action_bound is None else jnp.clip(action, -action_bound, action_bound)
-        z = ensemble_apply(params, normalise_inputs(normaliser, obs, model_action))  # [E, B, obs]
         if member_mode == "random":
             members = jax.random.randint(k_member, (batch,), 0, ensemble_size)
         else:
             members = fixed_members
-        z = z[members, jnp.arange(batch)]  # [B, obs], each trajectory's member
-        if not _is_static_zero(noise_std):  # a deterministic model skips the draw
-            z = z + noise_std * jax.random.normal(k_noise, z.shape, z.dtype)
-        next_obs = bound_obs(normaliser, obs + denormalise_delta(normaliser, z), obs_bound)
-        reward = reward_fn(obs, action, next_obs)
+        sample = next_state(obs, action, members, k_noise)
+        bounded = bound_obs(normaliser, sample, obs_bound)
+        reward = reward_fn(obs, action, bounded)
         done = jnp.full((batch,), t == horizon - 1, jnp.float32)
-        return next_obs, Transition(obs, action, reward, next_obs, done)
+        return bounded, (Transition(obs, action, reward, sample if keep_sample else bounded, done), members)
 
     xs = (jax.random.split(key_scan, horizon), jnp.arange(horizon))
-    _, traj = jax.lax.scan(step, start_obs, xs)
-    return jax.tree_util.tree_map(lambda x: jnp.swapaxes(x, 0, 1), traj)  # [T, B] -> [B, T]
+    _, (traj, members) = jax.lax.scan(step, start_obs, xs)
+    swap = lambda x: jnp.swapaxes(x, 0, 1)  # noqa: E731  [T, B] -> [B, T]
+    return jax.tree_util.tree_map(swap, traj), swap(members).astype(jnp.int32)

@@ -4,6 +4,9 @@ One iteration (rllab's ``BatchPolopt.train`` loop body, with ``TRPO`` as the opt
 
 1. collect ``num_episodes`` episodes of the stochastic policy (no OU noise), ``[N, T]``;
    ``N T = 4000`` by default (20 episodes of 200 steps, E.4.3);
+
+then :func:`olbo_jax.policy.trpo_batch_update`, the batch step MB-TRPO takes on imagined batches too:
+
 2. values from the baseline fitted on the *previous* batch (rllab fits after computing advantages, so a
    batch's baseline never saw its own returns), GAE advantages, normalised;
 3. one TRPO step (:mod:`olbo_jax.trpo`) on the policy;
@@ -48,11 +51,15 @@ class MFTRPOHParams:
 
 @struct.dataclass
 class MFTRPOState:
-    """``params`` (optimised by TRPO), ``norm`` (running obs statistics), ``baseline`` coefficients
-    ``[2 obs_dim + 4]``, the TRPO state and the count of env steps taken."""
+    """``policy`` (optimised by TRPO), ``obs_norm`` (running obs statistics), ``baseline`` coefficients
+    ``[2 obs_dim + 4]``, the TRPO state and the count of env steps taken.
 
-    params: pol.PolicyParams
-    norm: pol.ObsNormalizer
+    The fields of the stage's ``TrainState`` of the same names: :func:`mf_trpo_iteration` reads and
+    replaces only these, so it runs on either (the stage's MF-TRPO phase passes its own state).
+    """
+
+    policy: pol.PolicyParams
+    obs_norm: pol.ObsNormalizer
     baseline: jax.Array
     trpo_state: trpo_lib.TRPOState
     env_steps: jax.Array
@@ -76,8 +83,8 @@ def mf_trpo_init(key: jax.Array, *, env, config: MFTRPOConfig = MFTRPOConfig()) 
     obs_dim, act_dim = env.observation_size, env.action_size
     params = pol.policy_init(key, obs_dim, act_dim, config.policy)
     return MFTRPOState(
-        params=params,
-        norm=pol.normalizer_init(obs_dim),
+        policy=params,
+        obs_norm=pol.normalizer_init(obs_dim),
         baseline=pol.baseline_init(obs_dim),
         trpo_state=_optimizer(config).init(params),
         env_steps=jnp.zeros((), jnp.int32),
@@ -85,7 +92,7 @@ def mf_trpo_init(key: jax.Array, *, env, config: MFTRPOConfig = MFTRPOConfig()) 
 
 
 def mf_trpo_iteration(
-    state: MFTRPOState,
+    state,
     key: jax.Array,
     hparams: MFTRPOHParams = MFTRPOHParams(),
     *,
@@ -94,6 +101,8 @@ def mf_trpo_iteration(
 ) -> tuple[MFTRPOState, dict[str, jax.Array]]:
     """Collect a batch, take one TRPO step; returns ``(state, metrics)`` (scalars).
 
+    ``state``: an :class:`MFTRPOState`, or any state with its fields (the stage's ``TrainState``).
+
     ``metrics["return"]`` is the mean undiscounted return of the episodes collected with the policy
     *before* the step (rllab's ``AverageReturn``).
     """
@@ -101,42 +110,20 @@ def mf_trpo_iteration(
     batch = rollout.collect(
         env,
         pol.policy_fn,
-        (state.params, state.norm),
+        (state.policy, state.obs_norm),
         key,
         num_episodes=config.num_episodes,
         episode_length=horizon,
         ou_sigma=0.0,
     )
-    time = jnp.broadcast_to(jnp.arange(horizon, dtype=jnp.float32), batch.reward.shape)
-    features = pol.baseline_features((batch.obs - state.norm.mean) / state.norm.std, time)
-    values = pol.baseline_predict(state.baseline, features)  # [N, T]
-    advantages = trpo_lib.gae_advantages(
-        batch.reward, values, batch.done, discount=hparams.discount, gae_lambda=hparams.gae_lambda
+    state, info, explained = pol.trpo_batch_update(
+        state, batch, _optimizer(config), discount=hparams.discount, gae_lambda=hparams.gae_lambda,
+        trpo_hparams=hparams.trpo, clipped_actions=True, update_normaliser=True, baseline_reg=hparams.baseline_reg,
     )
-    returns = trpo_lib.discounted_returns(batch.reward, batch.done, discount=hparams.discount)
-
-    surrogate_fn, kl_fn = pol.trpo_objectives(
-        state.params, state.norm, batch.obs, batch.action, trpo_lib.normalize_advantages(advantages)
-    )
-    params, trpo_state, info = _optimizer(config).update(
-        state.trpo_state, state.params, surrogate_fn=surrogate_fn, kl_fn=kl_fn, hparams=hparams.trpo
-    )
-
-    norm = pol.normalizer_update(state.norm, batch.obs)
-    params = pol.rebase_normalizer(params, state.norm, norm)
-    new_features = pol.baseline_features((batch.obs - norm.mean) / norm.std, time)
-    baseline = pol.baseline_fit(new_features, returns, hparams.baseline_reg)
-
     metrics = {
         "return": rollout.episode_returns(batch).mean(),
-        "explained_variance": _explained_variance(values, returns),
-        "entropy": pol.entropy(params.log_std),
+        "explained_variance": explained,
+        "entropy": pol.entropy(state.policy.log_std),
         **info._asdict(),
     }
-    new_state = MFTRPOState(params, norm, baseline, trpo_state, state.env_steps + batch.reward.size)
-    return new_state, metrics
-
-
-def _explained_variance(pred: jax.Array, target: jax.Array) -> jax.Array:
-    """``1 - Var(target - pred) / Var(target)`` (rllab's ``ExplainedVariance`` diagnostic)."""
-    return 1.0 - jnp.var(target - pred) / (jnp.var(target) + 1e-8)
+    return state.replace(env_steps=state.env_steps + batch.reward.size), metrics

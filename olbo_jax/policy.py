@@ -31,6 +31,8 @@ import jax.numpy as jnp
 from flax import struct
 from jax.scipy.special import log_ndtr
 
+from olbo_jax import trpo as trpo_lib
+
 MIN_LOG_STD = math.log(1e-6)  # rllab's GaussianMLPPolicy min_std
 _LOG_2PI = math.log(2.0 * math.pi)
 
@@ -273,3 +275,70 @@ def baseline_fit(features: jax.Array, returns: jax.Array, reg_coeff: float = 1e-
 def baseline_predict(coeffs: jax.Array, features: jax.Array) -> jax.Array:
     """``features [..., F] @ coeffs [F] -> [...]``."""
     return features @ coeffs
+
+
+def explained_variance(pred: jax.Array, target: jax.Array) -> jax.Array:
+    """``1 - Var(target - pred) / Var(target)`` (rllab's ``ExplainedVariance`` diagnostic)."""
+    return 1.0 - jnp.var(target - pred) / (jnp.var(target) + 1e-8)
+
+
+# --- rllab's batch step: advantages, TRPO, baseline ------------------------------------------------
+def advantages(
+    norm: ObsNormalizer, baseline: jax.Array, batch, *, discount: jax.Array | float, gae_lambda: jax.Array | float
+) -> tuple[jax.Array, jax.Array, jax.Array, jax.Array]:
+    """rllab's targets of a batch ``[N, T, ...]`` (a :class:`olbo_jax.rollout.Transition`, real or imagined):
+    ``(baseline features, values, normalised GAE advantages, discounted returns)``, leaves ``[N, T, ...]``.
+
+    The values come from ``baseline``, fitted on the *previous* batch: rllab fits after computing the
+    advantages, so a batch's baseline never saw its own returns.
+    """
+    features = baseline_features((batch.obs - norm.mean) / norm.std)
+    values = baseline_predict(baseline, features)
+    adv = trpo_lib.gae_advantages(batch.reward, values, batch.done, discount=discount, gae_lambda=gae_lambda)
+    returns = trpo_lib.discounted_returns(batch.reward, batch.done, discount=discount)
+    return features, values, trpo_lib.normalize_advantages(adv), returns
+
+
+def trpo_batch_update(
+    state,
+    batch,
+    optimizer: trpo_lib.TRPO,
+    *,
+    discount: jax.Array | float,
+    gae_lambda: jax.Array | float,
+    trpo_hparams: trpo_lib.TRPOHParams,
+    clipped_actions: bool,
+    update_normaliser: bool = False,
+    baseline_reg: jax.Array | float = 1e-5,
+):
+    """One TRPO step of the policy on a batch ``[N, T, ...]``, rllab's ``BatchPolopt.train`` body: the one
+    batch update of MB-TRPO's imagined batches and MF-TRPO's real ones.
+
+    :func:`advantages`; the TRPO step on :func:`trpo_objectives` (``clipped_actions``: the batch stores the
+    executed, clipped actions, as real episodes do; imagined batches store the Gaussian samples); with
+    ``update_normaliser`` (MF-TRPO: a real batch) the batch's observations are folded into ``obs_norm``
+    and the policy rebased (:func:`rebase_normalizer`, the policy unchanged); last, the baseline refitted
+    to this batch's discounted returns, on the features under the normaliser now in use.
+
+    Args:
+      state: any ``flax.struct`` dataclass with fields ``policy``, ``obs_norm``, ``baseline`` and
+        ``trpo_state`` (the stage's ``TrainState``, :class:`olbo_jax.mf_trpo.MFTRPOState`); only those change.
+    Returns:
+      ``(state, TRPOInfo, explained variance of the values)``.
+    """
+    norm = state.obs_norm
+    features, values, adv, returns = advantages(
+        norm, state.baseline, batch, discount=discount, gae_lambda=gae_lambda
+    )
+    surrogate_fn, kl_fn = trpo_objectives(state.policy, norm, batch.obs, batch.action, adv, clipped_actions=clipped_actions)
+    params, trpo_state, info = optimizer.update(
+        state.trpo_state, state.policy, surrogate_fn=surrogate_fn, kl_fn=kl_fn, hparams=trpo_hparams
+    )
+    if update_normaliser:
+        new_norm = normalizer_update(norm, batch.obs)
+        params = rebase_normalizer(params, norm, new_norm)
+        norm = new_norm
+        features = baseline_features((batch.obs - norm.mean) / norm.std)
+    baseline = baseline_fit(features, returns, baseline_reg)
+    state = state.replace(policy=params, obs_norm=norm, baseline=baseline, trpo_state=trpo_state)
+    return state, info, explained_variance(values, returns)

@@ -54,7 +54,6 @@ from typing import Any, Callable, NamedTuple
 
 import jax
 import jax.numpy as jnp
-import optax
 from flax import struct
 
 from olbo_jax import augmented
@@ -145,45 +144,17 @@ def _all_finite(tree) -> jax.Array:
     return jnp.all(jnp.stack(leaves)) if leaves else jnp.array(True)
 
 
-def _advantages(state: TrainState, batch: rollout.Transition, hp: HParams) -> tuple[jax.Array, jax.Array, jax.Array]:
-    """``(baseline features, normalised GAE advantages, discounted returns)`` of a batch ``[N, T, ...]``."""
-    norm = state.obs_norm
-    features = pol.baseline_features((batch.obs - norm.mean) / norm.std)
-    values = pol.baseline_predict(state.baseline, features)
-    adv = trpo_lib.gae_advantages(batch.reward, values, batch.done, discount=hp.discount, gae_lambda=hp.gae_lambda)
-    returns = trpo_lib.discounted_returns(batch.reward, batch.done, discount=hp.discount)
-    return features, trpo_lib.normalize_advantages(adv), returns
+def _advantages(state: TrainState, batch: rollout.Transition, hp: HParams):
+    """:func:`olbo_jax.policy.advantages` of a batch ``[N, T, ...]`` under the run's normaliser and baseline."""
+    return pol.advantages(state.obs_norm, state.baseline, batch, discount=hp.discount, gae_lambda=hp.gae_lambda)
 
 
-def trpo_batch_update(
-    state: TrainState,
-    batch: rollout.Transition,
-    hp: HParams,
-    optimizer: trpo_lib.TRPO,
-    *,
-    clipped_actions: bool,
-) -> tuple[TrainState, Metrics]:
-    """One TRPO step of the policy on a batch ``[N, T, ...]`` (real or imagined), rllab's order.
-
-    Values come from the baseline fitted on the previous batch; GAE advantages, normalised; the TRPO
-    step; then the baseline is refitted to this batch's discounted returns.
-    """
-    norm = state.obs_norm
-    features, adv, returns = _advantages(state, batch, hp)
-    surrogate_fn, kl_fn = pol.trpo_objectives(
-        state.policy, norm, batch.obs, batch.action, adv, clipped_actions=clipped_actions
-    )
-    params, trpo_state, info = optimizer.update(
-        state.trpo_state, state.policy, surrogate_fn=surrogate_fn, kl_fn=kl_fn, hparams=_trpo_hparams(hp)
-    )
-    baseline = pol.baseline_fit(features, returns)
-    metrics = {
-        "batch_return": rollout.episode_returns(batch).mean(),
+def _trpo_metrics(info: trpo_lib.TRPOInfo) -> Metrics:
+    return {
         "kl": info.kl_after,
         "surrogate_gain": info.surrogate_after - info.surrogate_before,
         "accepted": info.accepted.astype(jnp.float32),
     }
-    return state.replace(policy=params, baseline=baseline, trpo_state=trpo_state), metrics
 
 
 class _Setup(NamedTuple):
@@ -324,7 +295,11 @@ def _imagined_iteration(s: _Setup, hp: HParams, state: TrainState, _) -> tuple[T
         obs_bound=hp.imagine_obs_bound,
     )
     # imagined actions are the Gaussian samples themselves (the model sees them clipped)
-    state, metrics = trpo_batch_update(state, batch, hp, s.optimizer, clipped_actions=False)
+    state, info, _ = pol.trpo_batch_update(
+        state, batch, s.optimizer, discount=hp.discount, gae_lambda=hp.gae_lambda, trpo_hparams=_trpo_hparams(hp),
+        clipped_actions=False,
+    )
+    metrics = {"batch_return": rollout.episode_returns(batch).mean(), **_trpo_metrics(info)}
     metrics.update(_imagined_batch_metrics(batch, state.model.normaliser))
     return _train_critic(s, hp, state, batch, metrics)
 
@@ -367,12 +342,7 @@ def _real_iteration(s: _Setup, hp: HParams, state: TrainState, _) -> tuple[Train
         max_backtracks=s.config.max_backtracks,
     )
     mf_hp = mf_trpo.MFTRPOHParams(discount=hp.discount, gae_lambda=hp.gae_lambda, trpo=_trpo_hparams(hp))
-    mf_state = mf_trpo.MFTRPOState(state.policy, state.obs_norm, state.baseline, state.trpo_state, state.env_steps)
-    mf_state, m = mf_trpo.mf_trpo_iteration(mf_state, key, mf_hp, env=s.env, config=mf_config)
-    state = state.replace(
-        policy=mf_state.params, obs_norm=mf_state.norm, baseline=mf_state.baseline,
-        trpo_state=mf_state.trpo_state, env_steps=mf_state.env_steps,
-    )
+    state, m = mf_trpo.mf_trpo_iteration(state, key, mf_hp, env=s.env, config=mf_config)
     metrics = {
         "batch_return": m["return"],
         "kl": m["kl_after"],
@@ -411,31 +381,25 @@ def _policy_phase(s: _Setup, hp: HParams, state: TrainState) -> tuple[TrainState
 _JOINT_ONLY = ("olbo_policy_kl", "olbo_model_kl", "olbo_policy_dkl", "olbo_model_loss", "olbo_joint")
 
 
-def _model_objective(params, normaliser, batch, *, norm, extra_loss):
-    losses = dynamics.model_loss(params, normaliser, batch, norm)
-    total = losses.sum() if extra_loss is None else losses.sum() + extra_loss(params, normaliser, batch)
-    return total, losses
-
-
 def _model_step(s: _Setup, hp: HParams, slots: tuple[jax.Array, jax.Array], state: TrainState, _) -> tuple[TrainState, jax.Array]:
     """One Adam step of the model's L1 loss (+ D^G if on) on a real minibatch ``[E, B, H, ...]``.
 
     The alternation's model-learning step ("minimising the term D(M, pi) with respect to the model
     stochastically", section 5): each member draws ``model_batch_size`` windows uniformly, with
-    replacement, from the buffer's training slots (``slots``: their indices, and how many). Same Adam
-    state and traced learning rate as :func:`olbo_jax.dynamics.fit`. Returns the members' mean loss.
+    replacement, from the buffer's training slots (``slots``: their indices, and how many), unlike
+    :func:`olbo_jax.dynamics.fit`'s epochs over a shuffled order; the step itself is fit's
+    (:func:`olbo_jax.dynamics.adam_step`: the same Adam state and traced learning rate). Returns the
+    members' mean loss.
     """
     state, key = _split(state)
     index, count = slots
     cfg = s.dyn_config
     start = index[jax.random.randint(key, (cfg.ensemble_size, cfg.batch_size), 0, count)]  # [E, B]
-    window = (start[..., None] + jnp.arange(cfg.horizon_h)) % state.buffer.capacity
-    batch = jax.tree_util.tree_map(lambda d: d[window], state.buffer.data)
-    objective = functools.partial(_model_objective, norm=cfg.norm, extra_loss=_dg_extra_loss(s, state, hp))
     model = state.model
-    grads, losses = jax.grad(objective, has_aux=True)(model.params, model.normaliser, batch)
-    updates, opt_state = optax.scale_by_adam().update(grads, model.opt_state, model.params)
-    params = jax.tree_util.tree_map(lambda p, u: p - hp.model_lr * u, model.params, updates)
+    params, opt_state, losses = dynamics.adam_step(
+        model.params, model.opt_state, model.normaliser, state.buffer.data, start, hp.model_lr,
+        horizon=cfg.horizon_h, norm=cfg.norm, extra_loss=_dg_extra_loss(s, state, hp),
+    )
     return state.replace(model=model.replace(params=params, opt_state=opt_state)), losses.mean()
 
 
@@ -450,7 +414,7 @@ def _joint_iteration(s: _Setup, hp: HParams, policy_ref: pol.PolicyParams, state
         params, state.obs_norm, normaliser, s.env.reward, start, k_imagine,
         horizon=s.config.imagine_horizon, member_mode=s.config.imagine_member, obs_bound=hp.imagine_obs_bound,
     )
-    features, adv, returns = _advantages(state, batch, hp)
+    features, _, adv, returns = _advantages(state, batch, hp)
     new, trpo_state, info = augmented.trpo_step(
         s.joint_optimizer, state.trpo_state, params, state.obs_norm, normaliser, batch, member, adv,
         hparams=_trpo_hparams(hp), policy_ref=policy_ref if s.config.olbo_policy_kl else None, delta=hp.kl_radius,
@@ -463,9 +427,7 @@ def _joint_iteration(s: _Setup, hp: HParams, policy_ref: pol.PolicyParams, state
     )
     metrics = {
         **_imagined_batch_metrics(batch, normaliser),
-        "kl": info.kl_after,
-        "surrogate_gain": info.surrogate_after - info.surrogate_before,
-        "accepted": info.accepted.astype(jnp.float32),
+        **_trpo_metrics(info),
         "olbo_policy_kl": policy_kl,
         "olbo_model_kl": model_kl,
         "olbo_policy_dkl": jnp.sqrt(jnp.maximum(  # d_KL(pi, pi_k) of eq. (4.3); rounding can make the KL -0

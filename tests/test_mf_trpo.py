@@ -48,9 +48,9 @@ def test_mf_trpo_runs_on_the_mjx_swimmer():
     for k, v in metrics.items():
         assert np.isfinite(np.asarray(v)).all(), k
     assert bool(metrics["accepted"]) and float(metrics["kl_after"]) <= 0.01
-    assert state.params.layers[0][0].shape == (env.observation_size, 32)
-    assert int(state.norm.count) == 2 * 4 * 20
-    moved = jax.tree_util.tree_map(lambda a, b: float(jnp.abs(a - b).max()), state.params, state0.params)
+    assert state.policy.layers[0][0].shape == (env.observation_size, 32)
+    assert int(state.obs_norm.count) == 2 * 4 * 20
+    moved = jax.tree_util.tree_map(lambda a, b: float(jnp.abs(a - b).max()), state.policy, state0.policy)
     assert max(jax.tree_util.tree_leaves(moved)) > 0
     # the baseline was fitted: it predicts something other than rllab's initial zero
     assert float(jnp.abs(state.baseline).max()) > 0
