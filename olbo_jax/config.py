@@ -23,13 +23,15 @@ from typing import Any
 import jax.numpy as jnp
 from flax import struct
 
+from olbo_jax import algorithms
 from olbo_jax.dynamics import NORMS
 
-ALGOS = ("l1-mb-trpo", "l2-mb-trpo", "mse-mb-trpo", "mf-trpo", "olbo", "mb-trpo")
+# the built-in algorithms (olbo_jax.algorithms; algorithms.names() lists any registered since)
+ALGOS = algorithms.names()
 PRESETS = ("paper", "quick", "smoke")
-# model-loss norm of each model-based algorithm (section 5: the three baselines differ only here);
-# ``mb-trpo`` takes its norms from ``Config.model_loss``, several of them in one program
-MODEL_NORM = {"l1-mb-trpo": "l1", "l2-mb-trpo": "l2", "mse-mb-trpo": "mse", "olbo": "l1"}
+# model-loss norm of each built-in algorithm with a fixed one (section 5: the three baselines differ only
+# here); ``mb-trpo`` takes its norms from ``Config.model_loss``, several of them in one program
+MODEL_NORM = {n: s.model_norm for n in ALGOS if (s := algorithms.get(n)).model_norm is not None}
 MODEL_LOSSES = NORMS  # the model loss norms, in the order HParams.model_loss indexes (dynamics.error_norm)
 
 SWEEPABLE = (
@@ -167,12 +169,18 @@ class Config:
         return cls(**kwargs)
 
     @property
+    def spec(self) -> algorithms.AlgorithmSpec:
+        """The registered spec of ``algo`` (:mod:`olbo_jax.algorithms`)."""
+        return algorithms.get(self.algo)
+
+    @property
     def is_model_based(self) -> bool:
-        return self.algo != "mf-trpo"
+        return self.spec.model
 
     @property
     def is_olbo(self) -> bool:
-        return self.algo == "olbo"
+        """The state carries ``pi~``'s model noise (OLBO's joint phase, appendix E.1)."""
+        return self.spec.model_noise
 
     @property
     def uses_discrepancy(self) -> bool:
@@ -187,7 +195,8 @@ class Config:
     @property
     def model_losses(self) -> tuple[str, ...]:
         """The loss norm of every run's model, one entry per run group (``mb-trpo``: ``model_loss``)."""
-        return self.model_loss if self.algo == "mb-trpo" else (MODEL_NORM.get(self.algo, "l1"),)
+        spec = self.spec
+        return self.model_loss if spec.losses_from_config else (spec.model_norm or "l1",)
 
     @property
     def model_norm(self) -> str:
@@ -262,7 +271,7 @@ def sweep_runs(config: Config) -> list[dict[str, Any]]:
         for combo in itertools.product(*(getattr(config, n) for n in SWEEPABLE)):
             for seed in config.seeds:
                 run = {"run": len(runs), "seed": int(seed), **dict(zip(SWEEPABLE, combo))}
-                if config.algo == "mb-trpo":
+                if config.spec.losses_from_config:
                     run["model_loss"] = loss
                 runs.append(run)
     return runs
@@ -342,8 +351,8 @@ def make_config(env: str, algo: str, preset: str = "paper", **overrides: Any) ->
 
     if env not in envs.names():
         raise ConfigError(f"unknown env {env!r}; known envs: {', '.join(envs.names())}")
-    if algo not in ALGOS:
-        raise ConfigError(f"unknown algorithm {algo!r}; known algorithms: {', '.join(ALGOS)}")
+    if algo not in algorithms.names():
+        raise ConfigError(f"unknown algorithm {algo!r}; known algorithms: {', '.join(algorithms.names())}")
     fields = {f.name for f in dataclasses.fields(Config)}
     unknown = sorted(set(overrides) - fields)
     if unknown:
@@ -369,6 +378,26 @@ def _require(ok: bool, field: str, message: str) -> None:
         raise ConfigError(f"{field.replace('_', '-')}: {message}")
 
 
+def _validate_algorithm(config: Config) -> None:
+    """The rules of ``config.algo``'s spec: a model loss list for ``mb-trpo`` alone, no collection phase
+    to evaluate in and no discrepancy loss without a model."""
+    _require(
+        config.is_model_based or not config.eval_with_collect,
+        "eval_with_collect", "mf-trpo has no collection phase to evaluate in (it collects inside its TRPO steps)",
+    )
+    _require(
+        config.is_model_based or all(v == 0 for v in config.dg_coef),
+        "dg_coef", "the discrepancy loss needs a model-based algorithm, not mf-trpo",
+    )
+    if config.algo == "mb-trpo":
+        _require(len(config.model_loss) > 0, "model_loss", f"mb-trpo needs one or more of {', '.join(MODEL_LOSSES)}")
+        for v in config.model_loss:
+            _require(v in MODEL_LOSSES, "model_loss", f"one of {', '.join(MODEL_LOSSES)}, got {v!r}")
+        _require(len(set(config.model_loss)) == len(config.model_loss), "model_loss", "losses must be distinct")
+    else:
+        _require(not config.model_loss, "model_loss", f"only mb-trpo takes it, not {config.algo}")
+
+
 def validate(config: Config) -> None:
     """Raises :class:`ConfigError` naming the first field that cannot run. Nothing compiles before this."""
     for f in dataclasses.fields(Config):
@@ -392,14 +421,7 @@ def validate(config: Config) -> None:
     _require(len(set(config.seeds)) == len(config.seeds), "seeds", "seeds must be distinct")
     for s in config.seeds:
         _require(isinstance(s, int) and not isinstance(s, bool) and 0 <= s < 2**31, "seeds", f"seeds are integers in [0, 2^31), got {s!r}")
-    _require(
-        config.is_model_based or not config.eval_with_collect,
-        "eval_with_collect", "mf-trpo has no collection phase to evaluate in (it collects inside its TRPO steps)",
-    )
-    _require(
-        config.is_model_based or all(v == 0 for v in config.dg_coef),
-        "dg_coef", "the discrepancy loss needs a model-based algorithm, not mf-trpo",
-    )
+    _validate_algorithm(config)
     for name in ("warmup_stages", "dg_critic_stages"):
         _require(getattr(config, name) >= 0, name, f"must be >= 0, got {getattr(config, name)}")
     _require(
@@ -415,13 +437,6 @@ def validate(config: Config) -> None:
         sizes = getattr(config, name)
         _require(len(sizes) > 0 and all(isinstance(h, int) and h > 0 for h in sizes), name, f"positive layer sizes, got {sizes}")
     _require(config.imagine_member in ("random", "fixed"), "imagine_member", "one of random, fixed")
-    if config.algo == "mb-trpo":
-        _require(len(config.model_loss) > 0, "model_loss", f"mb-trpo needs one or more of {', '.join(MODEL_LOSSES)}")
-        for v in config.model_loss:
-            _require(v in MODEL_LOSSES, "model_loss", f"one of {', '.join(MODEL_LOSSES)}, got {v!r}")
-        _require(len(set(config.model_loss)) == len(config.model_loss), "model_loss", "losses must be distinct")
-    else:
-        _require(not config.model_loss, "model_loss", f"only mb-trpo takes it, not {config.algo}")
     _require(
         config.trpo_batch_size % config.imagine_horizon == 0,
         "trpo_batch_size",

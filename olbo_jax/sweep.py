@@ -98,12 +98,12 @@ class Sweep:
         self._init = jax.jit(jax.vmap(self.stage.init), out_shardings=s)
         # every phase and the fused step take the stage counter unbatched (in_axes None): every run of a
         # sweep is at the same stage, so OLBO's warm-up/joint ``lax.cond`` stays a branch under vmap
-        # (stage.py, _improve_policy); the other phases ignore it
+        # (olbo.policy_phase); the other phases ignore it
         st = self.stage
         self._programs = {
-            name: jax.jit(jax.vmap(p, in_axes=(0, 0, None)), in_shardings=(s, s, rep), out_shardings=(s, s),
-                          donate_argnums=donate, compiler_options=opts)
-            for name, p in zip((*st.phase_names, "step"), (st.collect, st.fit_model, st.improve_policy, st.evaluate, st.step))
+            name: jax.jit(jax.vmap(st.phase(name), in_axes=(0, 0, None)), in_shardings=(s, s, rep),
+                          out_shardings=(s, s), donate_argnums=donate, compiler_options=opts)
+            for name in (*st.phase_names, "step")
         }
 
     @property

@@ -22,8 +22,8 @@ from olbo_jax import augmented as aug
 from olbo_jax import config as cfg
 from olbo_jax import discrepancy as dg
 from olbo_jax import dynamics
+from olbo_jax import phases
 from olbo_jax import policy as pol
-from olbo_jax import stage as stage_lib
 from olbo_jax import trpo as trpo_lib
 from olbo_jax.rollout import Transition
 
@@ -438,14 +438,14 @@ def test_critic_learns_the_value_of_a_constant_reward():
 def _critic_stage_state(stage: int):
     critic = dg.critic_init(jax.random.PRNGKey(17), OBS, (16, 16))
     model = dynamics.DynamicsState(params=None, opt_state=None, normaliser=_normaliser(), num_fits=jnp.ones((), jnp.int32))
-    return stage_lib.TrainState(policy=None, obs_norm=None, baseline=None, trpo_state=None, model=model, buffer=None,
+    return phases.TrainState(policy=None, obs_norm=None, baseline=None, trpo_state=None, model=model, buffer=None,
                                 key=None, stage=jnp.asarray(stage, jnp.int32), env_steps=None, critic=critic)
 
 
 def test_critic_is_frozen_from_the_set_stage_on_and_dg_weighs_in_only_then():
     config = cfg.Config(dg_coef=(1e-3,), dg_critic_stages=3)
-    setup = stage_lib._Setup(config, env=None, optimizer=None, joint_optimizer=None, policy_config=None,
-                             dyn_config=None, fit_steps=0, use_dg=config.uses_discrepancy)
+    setup = phases.Setup(config, spec=config.spec, env=None, optimizer=None, policy_config=None,
+                         dyn_config=None, fit_steps=0, use_dg=config.uses_discrepancy)
     hp = cfg.stack_hparams(cfg.sweep_runs(config))
     hp = jax.tree_util.tree_map(lambda x: x[0], hp)
     batch = _td_batch(jax.random.PRNGKey(18))
@@ -454,14 +454,14 @@ def test_critic_is_frozen_from_the_set_stage_on_and_dg_weighs_in_only_then():
     per_member = jax.tree_util.tree_map(lambda x: jnp.stack([x, x]), real)
     for stage in range(5):
         state = _critic_stage_state(stage)
-        new, m = stage_lib._train_critic(setup, hp, state, batch, {})
+        new, m = phases.train_critic(setup, state, hp, batch, {})
         frozen = stage >= 3
         same = all(bool(jnp.all(a == b)) for a, b in zip(jax.tree_util.tree_leaves(new.critic), jax.tree_util.tree_leaves(state.critic)))
         assert same == frozen, stage
         assert np.isfinite(float(m["dg_critic_loss"]))
-        extra = stage_lib._dg_extra_loss(setup, state, hp)(wrong, norm, per_member)
+        extra = phases.dg_extra_loss(setup, state, hp)(wrong, norm, per_member)
         assert (float(extra) > 0) == frozen, stage  # "after 3 stages, we fix the critic ... and add the loss"
-    assert stage_lib._dg_extra_loss(setup._replace(use_dg=False), state, hp) is None
+    assert phases.dg_extra_loss(setup._replace(use_dg=False), state, hp) is None
 
 
 # --- the command line, smoke preset -------------------------------------------------------------------
@@ -528,7 +528,7 @@ def test_a_sweep_s_shared_stage_counter_keeps_olbo_s_phase_choice_a_branch():
     config = cfg.make_config("halfcheetah", "olbo", "smoke", seeds=(0, 1))
     sweep = Sweep(config)
     state = sweep.abstract_state()
-    shared = jax.make_jaxpr(jax.vmap(sweep.stage.improve_policy, in_axes=(0, 0, None)))(state, sweep.hparams, jnp.int32(0))
-    batched = jax.make_jaxpr(jax.vmap(sweep.stage.improve_policy))(state, sweep.hparams)
+    shared = jax.make_jaxpr(jax.vmap(sweep.stage.policy, in_axes=(0, 0, None)))(state, sweep.hparams, jnp.int32(0))
+    batched = jax.make_jaxpr(jax.vmap(sweep.stage.policy))(state, sweep.hparams)
     assert "cond" in {e.primitive.name for e in shared.jaxpr.eqns}
     assert "cond" not in {e.primitive.name for e in batched.jaxpr.eqns}

@@ -131,7 +131,7 @@ def test_eval_with_collect_evaluates_the_stage_start_policy_in_the_collection_sc
     """The fused collection feeds the buffer what the plain one does and evaluates the policy it starts from."""
     import jax
 
-    from olbo_jax import rollout, stage
+    from olbo_jax import phases, rollout
 
     off = shared_sweep(cfg.make_config("swimmer", "l1-mb-trpo", "smoke"))
     on = Sweep(cfg.make_config("swimmer", "l1-mb-trpo", "smoke", eval_with_collect=True))
@@ -149,7 +149,7 @@ def test_eval_with_collect_evaluates_the_stage_start_policy_in_the_collection_sc
     policy, norm = jax.tree_util.tree_map(lambda x: x[0], (start.policy, start.obs_norm))
     key = jax.random.fold_in(jax.random.split(start.key[0])[1], 1)
     alone = jax.jit(rollout.collect, static_argnames=("env", "policy_fn", "num_episodes", "episode_length"))(
-        on.env, stage._mean_policy, (policy, norm), key, num_episodes=config.eval_episodes,
+        on.env, phases.mean_policy, (policy, norm), key, num_episodes=config.eval_episodes,
         episode_length=config.episode_length, ou_sigma=0.0,
     )
     assert np.isfinite(m["eval_return"][0])

@@ -1,0 +1,163 @@
+"""OLBO's policy phase (section 5): L1-MB-TRPO's warm start, then the joint phase of ``pi~ = (pi, M)``.
+
+Algorithm 1 maximises the lower bound over the policy *and* the model. Section 5 runs it as L1-MB-TRPO
+for the first ``warmup_stages`` stages (3, "9e4 steps"), then alternates, in each later stage's phase 3,
+``olbo_rounds = olbo_trpo_iters_per_stage / olbo_trpo_steps`` rounds (800 / 10 = 80) of
+
+* ``olbo_model_steps`` (40) Adam steps of the model's L1 loss (+ D^G, eq. (4.8), if on) on real minibatches
+  ("minimising the term D(M, pi) with respect to the model stochastically");
+* ``olbo_trpo_steps`` (10) TRPO steps of the augmented policy ``pi~ = (pi, M)`` of appendix E.1
+  (:mod:`olbo_jax.augmented`) on its own imagined rollouts, which move the policy, the model and the
+  model's noise together (their natural gradient by one CG per block, policy and model; ``olbo_block_cg``
+  false: one shared CG over ``pi~``).
+
+Phase 2 (the full fit) still runs in joint stages: it first fits the model, as moved by the last stage's
+joint steps, to the newly collected data, and the alternation starts from there. The choice of phase 3 is
+a ``lax.cond`` on the stage counter, so a sweep stays one program (:func:`policy_phase`).
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+from olbo_jax import augmented
+from olbo_jax import dynamics
+from olbo_jax import policy as pol
+from olbo_jax import trpo as trpo_lib
+from olbo_jax.config import HParams
+from olbo_jax.phases import (
+    Metrics,
+    Setup,
+    TrainState,
+    advantages,
+    all_finite,
+    dg_extra_loss,
+    imagined_batch_metrics,
+    imagined_policy_phase,
+    iteration_metrics,
+    split,
+    train_critic,
+    trpo_hparams,
+    trpo_metrics,
+)
+
+# metrics only the joint phase measures; a warm-start stage reports them as 0 (the keys of every stage agree)
+JOINT_ONLY = ("olbo_policy_kl", "olbo_model_kl", "olbo_policy_dkl", "olbo_model_loss", "olbo_joint")
+
+
+def joint_optimizer(s: Setup) -> trpo_lib.TRPO:
+    """The joint step's TRPO, on :func:`olbo_jax.augmented.blocks` of ``pi~``: one CG per block if
+    ``olbo_block_cg``."""
+    config = s.config
+    return trpo_lib.trpo(cg_iters=config.cg_iters, max_backtracks=config.max_backtracks, block_cg=config.olbo_block_cg)
+
+
+def model_step(s: Setup, state: TrainState, hp: HParams, slots: tuple[jax.Array, jax.Array]) -> tuple[TrainState, jax.Array]:
+    """One Adam step of the model's L1 loss (+ D^G if on) on a real minibatch ``[E, B, H, ...]``.
+
+    The alternation's model-learning step (section 5): each member draws ``model_batch_size`` windows
+    uniformly, with replacement, from the buffer's training slots (``slots``: their indices, and how many),
+    unlike :func:`olbo_jax.dynamics.fit`'s epochs over a shuffled order; the step itself is fit's
+    (:func:`olbo_jax.dynamics.adam_step`: the same Adam state and traced learning rate). Returns the
+    members' mean loss.
+    """
+    state, key = split(state)
+    index, count = slots
+    cfg = s.dyn_config
+    start = index[jax.random.randint(key, (cfg.ensemble_size, cfg.batch_size), 0, count)]  # [E, B]
+    model = state.model
+    params, opt_state, losses = dynamics.adam_step(
+        model.params, model.opt_state, model.normaliser, state.buffer.data, start, hp.model_lr,
+        horizon=cfg.horizon_h, norm=cfg.norm, extra_loss=dg_extra_loss(s, state, hp),
+    )
+    return state.replace(model=model.replace(params=params, opt_state=opt_state)), losses.mean()
+
+
+def joint_iteration(s: Setup, state: TrainState, hp: HParams, policy_ref: pol.PolicyParams) -> tuple[TrainState, Metrics]:
+    """One TRPO step of ``pi~ = (pi, M)`` jointly (appendix E.1) on a fresh batch of its own rollouts.
+
+    rllab's order, as :func:`olbo_jax.policy.trpo_batch_update`: advantages from the baseline fitted on the
+    previous batch, the step, then the baseline refitted to this batch. ``policy_ref`` is ``pi_k``, the
+    centre of the optional neighbourhood ``d_KL(pi, pi_k) <= kl_radius`` of eq. (4.3).
+    """
+    state, key = split(state)
+    k_start, k_imagine = jax.random.split(key)
+    start = dynamics.sample_start_obs(state.buffer, k_start, s.config.imagined_trajectories)
+    params = augmented.AugmentedParams(state.policy, state.model.params, state.model_log_std)
+    normaliser = state.model.normaliser
+    batch, member = augmented.imagine(
+        params, state.obs_norm, normaliser, s.env.reward, start, k_imagine,
+        horizon=s.config.imagine_horizon, member_mode=s.config.imagine_member, obs_bound=hp.imagine_obs_bound,
+    )
+    features, _, adv, returns = advantages(state, batch, hp)
+    new, trpo_state, info = augmented.trpo_step(
+        joint_optimizer(s), state.trpo_state, params, state.obs_norm, normaliser, batch, member, adv,
+        hparams=trpo_hparams(hp), policy_ref=policy_ref if s.config.olbo_policy_kl else None, delta=hp.kl_radius,
+        model_kl_weight=hp.olbo_model_kl_weight,
+    )
+    policy_kl, model_kl = augmented.kl_parts(params, new, state.obs_norm, normaliser, batch.obs, batch.action, member)
+    state = state.replace(
+        policy=new.policy, model=state.model.replace(params=new.model), model_log_std=new.model_log_std,
+        baseline=pol.baseline_fit(features, returns), trpo_state=trpo_state,
+    )
+    metrics = {
+        **imagined_batch_metrics(batch, normaliser),
+        **trpo_metrics(info),
+        "olbo_policy_kl": policy_kl,
+        "olbo_model_kl": model_kl,
+        "olbo_policy_dkl": jnp.sqrt(jnp.maximum(  # d_KL(pi, pi_k) of eq. (4.3); rounding can make the KL -0
+            augmented.policy_neighbourhood_kl(new.policy, policy_ref, state.obs_norm, batch.obs), 0.0)),
+    }
+    return train_critic(s, state, hp, batch, metrics)
+
+
+def joint_round(s: Setup, state: TrainState, hp: HParams, policy_ref, slots) -> tuple[TrainState, Metrics]:
+    """``olbo_model_steps`` model-learning steps on real data, then ``olbo_trpo_steps`` joint TRPO steps."""
+    state, losses = jax.lax.scan(
+        lambda st, _: model_step(s, st, hp, slots), state, None, length=s.config.olbo_model_steps
+    )
+    state, m = jax.lax.scan(
+        lambda st, _: joint_iteration(s, st, hp, policy_ref), state, None, length=s.config.olbo_trpo_steps
+    )
+    return state, {"olbo_model_loss": losses.mean(), **{k: v.mean() for k, v in m.items()}}
+
+
+def joint_phase(s: Setup, state: TrainState, hp: HParams) -> tuple[TrainState, Metrics]:
+    """OLBO's policy phase after the warm start: ``olbo_rounds`` rounds of :func:`joint_round` (section 5).
+
+    ``800 / 10 = 80`` rounds of (40 model steps, 10 TRPO steps on ``pi~``) at the paper's sizes. The policy
+    at the phase's start is ``pi_k``, the centre of the optional neighbourhood of eq. (4.3).
+    """
+    eligible = dynamics.window_starts(state.buffer, s.dyn_config)
+    slots = (jnp.nonzero(eligible, size=eligible.shape[0], fill_value=0)[0], jnp.maximum(eligible.sum(), 1))
+    policy_ref = state.policy
+    state, m = jax.lax.scan(
+        lambda st, _: joint_round(s, st, hp, policy_ref, slots), state, None, length=s.config.olbo_rounds
+    )
+    metrics = iteration_metrics(m, True)
+    metrics.update(olbo_joint=jnp.ones(()), finite_policy=all_finite((state.policy, state.model.params, state.model_log_std)))
+    return state, metrics
+
+
+def warmup_phase(s: Setup, state: TrainState, hp: HParams) -> tuple[TrainState, Metrics]:
+    """OLBO's warm start: exactly L1-MB-TRPO's policy phase; the joint-only metrics are 0."""
+    state, metrics = imagined_policy_phase(s, state, hp)
+    return state, {**metrics, **{k: jnp.zeros(()) for k in JOINT_ONLY}}
+
+
+def policy_phase(s: Setup, state: TrainState, hp: HParams, stage: jax.Array | None = None) -> tuple[TrainState, Metrics]:
+    """Phase 3 of OLBO: stages ``< warmup_stages`` run L1-MB-TRPO's phase, later ones the joint phase.
+
+    The choice is a ``lax.cond`` on the traced stage counter, so both are one program. ``stage`` (int32
+    scalar) overrides ``state.stage`` as the counter: a sweep passes it unbatched (every run of a sweep is
+    at the same stage), so under ``vmap`` the cond stays a branch and only the taken phase runs; with a
+    batched counter XLA would evaluate both phases and select per run.
+    """
+    state, metrics = jax.lax.cond(
+        (state.stage if stage is None else stage) < s.config.warmup_stages,
+        lambda st: warmup_phase(s, st, hp),
+        lambda st: joint_phase(s, st, hp),
+        state,
+    )
+    return state, {**metrics, "olbo_model_std": jnp.exp(state.model_log_std).mean()}
