@@ -379,23 +379,26 @@ def _require(ok: bool, field: str, message: str) -> None:
 
 
 def _validate_algorithm(config: Config) -> None:
-    """The rules of ``config.algo``'s spec: a model loss list for ``mb-trpo`` alone, no collection phase
-    to evaluate in and no discrepancy loss without a model."""
+    """The rules of ``config.algo``'s spec (:mod:`olbo_jax.algorithms`): a model loss list for the algorithms
+    that take their norms from it alone; no collection phase to evaluate in and no discrepancy loss without
+    a model."""
+    spec = config.spec
     _require(
-        config.is_model_based or not config.eval_with_collect,
-        "eval_with_collect", "mf-trpo has no collection phase to evaluate in (it collects inside its TRPO steps)",
+        spec.model or not config.eval_with_collect,
+        "eval_with_collect", f"{config.algo} has no collection phase to evaluate in (it collects inside its TRPO steps)",
     )
     _require(
-        config.is_model_based or all(v == 0 for v in config.dg_coef),
-        "dg_coef", "the discrepancy loss needs a model-based algorithm, not mf-trpo",
+        spec.model or all(v == 0 for v in config.dg_coef),
+        "dg_coef", f"the discrepancy loss needs a model-based algorithm, not {config.algo}",
     )
-    if config.algo == "mb-trpo":
-        _require(len(config.model_loss) > 0, "model_loss", f"mb-trpo needs one or more of {', '.join(MODEL_LOSSES)}")
+    if spec.losses_from_config:
+        _require(len(config.model_loss) > 0, "model_loss", f"{config.algo} needs one or more of {', '.join(MODEL_LOSSES)}")
         for v in config.model_loss:
             _require(v in MODEL_LOSSES, "model_loss", f"one of {', '.join(MODEL_LOSSES)}, got {v!r}")
         _require(len(set(config.model_loss)) == len(config.model_loss), "model_loss", "losses must be distinct")
     else:
-        _require(not config.model_loss, "model_loss", f"only mb-trpo takes it, not {config.algo}")
+        takers = ", ".join(n for n in algorithms.names() if algorithms.get(n).losses_from_config)
+        _require(not config.model_loss, "model_loss", f"only {takers} takes it, not {config.algo}")
 
 
 def validate(config: Config) -> None:
