@@ -41,14 +41,14 @@ def make_case(key, *, obs=17, act=6, ensemble=5, hidden=(500, 500), trajectories
     policy = pol.policy_init(k_pi, obs, act, pol.GaussianMLPPolicy(hidden=(32, 32)))
     dyn = dynamics.DynamicsConfig(obs_size=obs, action_size=act, ensemble_size=ensemble, hidden=tuple(hidden))
     params = aug.AugmentedParams(policy, dynamics.init_params(dyn, k_model), aug.model_log_std_init(obs))
-    obs_norm = pol.normalizer_init(obs)
+    obs_norm = pol.normaliser_init(obs)
     # small deltas, so that the untrained ReLU ensemble's 200-step rollouts stay bounded (a trained model's
     # deltas are a fraction of the state's scale too)
     normaliser = dynamics.identity_normaliser(obs, act).replace(delta_std=jnp.full((obs,), 0.003))
     start = jax.random.normal(k_start, (trajectories, obs))
     reward = lambda s, a, s1: -jnp.sum(jnp.square(s1 - 0.5), -1) - 0.1 * jnp.sum(jnp.square(a), -1)  # noqa: E731
     batch, member = aug.imagine(params, obs_norm, normaliser, reward, start, k_imagine, horizon=horizon)
-    adv = T.normalize_advantages(T.discounted_returns(batch.reward, batch.done))
+    adv = T.normalise_advantages(T.discounted_returns(batch.reward, batch.done))
     return params, obs_norm, normaliser, batch, member, adv
 
 

@@ -33,7 +33,7 @@ OBS, ACT, N, H = 18, 6, 20, 200  # 20 episodes of 200 steps = 4000 samples (E.4.
 def _data(key):
     k_p, k_o, k_a, k_r = jax.random.split(key, 4)
     params = pol.policy_init(k_p, OBS, ACT)
-    norm = pol.normalizer_init(OBS)
+    norm = pol.normaliser_init(OBS)
     obs = jax.random.normal(k_o, (N, H, OBS))
     action = jnp.clip(pol.sample(params, norm, obs, k_a), -1.0, 1.0)
     reward = jax.random.normal(k_r, (N, H))
@@ -42,7 +42,7 @@ def _data(key):
 
 def _update(data, max_kl):
     params, norm, obs, action, reward = data
-    adv = T.normalize_advantages(reward)
+    adv = T.normalise_advantages(reward)
     surr, kl_fn = pol.trpo_objectives(params, norm, obs, action, adv)
     opt = T.trpo()
     new, _, info = opt.update(opt.init(params), params, surrogate_fn=surr, kl_fn=kl_fn, hparams=T.TRPOHParams(max_kl))
@@ -54,12 +54,12 @@ def _learner(data, max_kl):
     done = jnp.zeros((N, H)).at[:, -1].set(1.0)
     coeffs = pol.baseline_init(OBS)
     values = pol.baseline_predict(coeffs, pol.baseline_features((obs - norm.mean) / norm.std))
-    adv = T.normalize_advantages(T.gae_advantages(reward, values, done))
+    adv = T.normalise_advantages(T.gae_advantages(reward, values, done))
     surr, kl_fn = pol.trpo_objectives(params, norm, obs, action, adv)
     opt = T.trpo()
     new, _, info = opt.update(opt.init(params), params, surrogate_fn=surr, kl_fn=kl_fn, hparams=T.TRPOHParams(max_kl))
-    norm2 = pol.normalizer_update(norm, obs)
-    new = pol.rebase_normalizer(new, norm, norm2)
+    norm2 = pol.normaliser_update(norm, obs)
+    new = pol.rebase_normaliser(new, norm, norm2)
     feats = pol.baseline_features((obs - norm2.mean) / norm2.std)
     coeffs = pol.baseline_fit(feats, T.discounted_returns(reward, done))
     return new, coeffs, info.kl_after

@@ -132,7 +132,7 @@ def model_log_prob(
 
 def log_prob(
     params: AugmentedParams,
-    obs_norm: pol.ObsNormalizer,
+    obs_norm: pol.ObsNormaliser,
     model_normaliser: dynamics.Normaliser,
     obs: jax.Array,
     action: jax.Array,
@@ -152,7 +152,7 @@ def log_prob(
 def kl_parts(
     params_old: AugmentedParams,
     params: AugmentedParams,
-    obs_norm: pol.ObsNormalizer,
+    obs_norm: pol.ObsNormaliser,
     model_normaliser: dynamics.Normaliser,
     obs: jax.Array,
     action: jax.Array,
@@ -181,7 +181,7 @@ def _kl_from(old, params, obs_norm, model_normaliser, obs, action, member):
 
 
 def policy_neighbourhood_kl(
-    policy: pol.PolicyParams, policy_ref: pol.PolicyParams, obs_norm: pol.ObsNormalizer, obs: jax.Array
+    policy: pol.PolicyParams, policy_ref: pol.PolicyParams, obs_norm: pol.ObsNormaliser, obs: jax.Array
 ) -> jax.Array:
     """``d_KL(pi, pi_ref)^2 = mean_s KL(pi(.|s) || pi_ref(.|s))`` on the batch's states, eq. (4.3) squared."""
     m, s = pol.policy_dist(policy, obs_norm, obs)
@@ -191,7 +191,7 @@ def policy_neighbourhood_kl(
 
 def trpo_objectives(
     params_old: AugmentedParams,
-    obs_norm: pol.ObsNormalizer,
+    obs_norm: pol.ObsNormaliser,
     model_normaliser: dynamics.Normaliser,
     batch: Transition,
     member: jax.Array,
@@ -243,7 +243,7 @@ def trpo_step(
     optimizer,
     trpo_state,
     params: AugmentedParams,
-    obs_norm: pol.ObsNormalizer,
+    obs_norm: pol.ObsNormaliser,
     model_normaliser: dynamics.Normaliser,
     batch: Transition,
     member: jax.Array,
@@ -268,7 +268,7 @@ def trpo_step(
 
 def imagine(
     params: AugmentedParams,
-    obs_norm: pol.ObsNormalizer,
+    obs_norm: pol.ObsNormaliser,
     model_normaliser: dynamics.Normaliser,
     reward_fn: dynamics.RewardFn,
     start_obs: jax.Array,

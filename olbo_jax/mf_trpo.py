@@ -59,7 +59,7 @@ class MFTRPOState:
     """
 
     policy: pol.PolicyParams
-    obs_norm: pol.ObsNormalizer
+    obs_norm: pol.ObsNormaliser
     baseline: jax.Array
     trpo_state: trpo_lib.TRPOState
     env_steps: jax.Array
@@ -84,7 +84,7 @@ def mf_trpo_init(key: jax.Array, *, env, config: MFTRPOConfig = MFTRPOConfig()) 
     params = pol.policy_init(key, obs_dim, act_dim, config.policy)
     return MFTRPOState(
         policy=params,
-        obs_norm=pol.normalizer_init(obs_dim),
+        obs_norm=pol.normaliser_init(obs_dim),
         baseline=pol.baseline_init(obs_dim),
         trpo_state=_optimizer(config).init(params),
         env_steps=jnp.zeros((), jnp.int32),

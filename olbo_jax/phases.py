@@ -50,7 +50,7 @@ class TrainState:
     """
 
     policy: pol.PolicyParams
-    obs_norm: pol.ObsNormalizer
+    obs_norm: pol.ObsNormaliser
     baseline: jax.Array  # [2 obs_dim + 4], rllab's linear feature baseline
     trpo_state: trpo_lib.TRPOState
     model: dynamics.DynamicsState | None
@@ -138,7 +138,7 @@ def init(s: Setup, key: jax.Array) -> TrainState:
     )
     return TrainState(
         policy=params,
-        obs_norm=pol.normalizer_init(env.observation_size),
+        obs_norm=pol.normaliser_init(env.observation_size),
         baseline=pol.baseline_init(env.observation_size),
         trpo_state=s.optimizer.init(params),
         model=model,
@@ -177,11 +177,11 @@ def collect(s: Setup, state: TrainState, hp: HParams, stage: jax.Array | None = 
     metrics = {"train_return": rollout.episode_returns(batch).mean()}
     if evaluation:
         metrics.update(eval_return=rollout.episode_returns(evaluation[0]).mean(), eval_env_steps=state.env_steps)
-    norm = pol.normalizer_update(state.obs_norm, batch.obs)
+    norm = pol.normaliser_update(state.obs_norm, batch.obs)
     state = state.replace(
         buffer=buffer_lib.add(state.buffer, rollout.flatten(batch)),
         obs_norm=norm,
-        policy=pol.rebase_normalizer(state.policy, state.obs_norm, norm),
+        policy=pol.rebase_normaliser(state.policy, state.obs_norm, norm),
         env_steps=state.env_steps + batch.reward.size,
     )
     return state, metrics

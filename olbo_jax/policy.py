@@ -3,7 +3,7 @@
 The policy is rllab's ``GaussianMLPPolicy``: a mean network of two tanh layers of 32 units with a linear
 output (Glorot-uniform weights, zero biases), and a state-independent log-std vector initialised to
 ``log(1.0)``, floored at ``log(1e-6)`` as rllab's ``min_std``. Observations are normalised by an
-:class:`ObsNormalizer` that TRPO does not optimise: it is passed beside the parameters.
+:class:`ObsNormaliser` that TRPO does not optimise: it is passed beside the parameters.
 
 Architecture lives in the parameter shapes, so every function below takes ``params`` and no config;
 :class:`GaussianMLPPolicy` (static) is read only by :func:`policy_init`.
@@ -58,7 +58,7 @@ class PolicyParams(NamedTuple):
 
 
 @struct.dataclass
-class ObsNormalizer:
+class ObsNormaliser:
     """Running observation statistics; ``policy_dist`` reads ``(obs - mean) / std``.
 
     ``mean``, ``std`` are ``[obs_dim]``; ``count`` is the number of observations folded in (0 at init,
@@ -82,12 +82,12 @@ def policy_init(key: jax.Array, obs_dim: int, act_dim: int, config: GaussianMLPP
     return PolicyParams(layers, jnp.full((act_dim,), math.log(config.init_std), jnp.float32))
 
 
-def normalizer_init(obs_dim: int) -> ObsNormalizer:
+def normaliser_init(obs_dim: int) -> ObsNormaliser:
     """The identity normaliser: mean 0, std 1, count 0."""
-    return ObsNormalizer(jnp.zeros((obs_dim,)), jnp.ones((obs_dim,)), jnp.zeros(()))
+    return ObsNormaliser(jnp.zeros((obs_dim,)), jnp.ones((obs_dim,)), jnp.zeros(()))
 
 
-def normalizer_update(norm: ObsNormalizer, obs: jax.Array, *, var_floor: float = 1e-4) -> ObsNormalizer:
+def normaliser_update(norm: ObsNormaliser, obs: jax.Array, *, var_floor: float = 1e-4) -> ObsNormaliser:
     """Folds ``obs [..., obs_dim]`` into the running mean and variance (Chan et al.'s parallel formula).
 
     ``std = sqrt(var + var_floor)`` keeps near-constant coordinates (swimmer's start state) from being
@@ -101,10 +101,10 @@ def normalizer_update(norm: ObsNormalizer, obs: jax.Array, *, var_floor: float =
     mean = norm.mean + delta * n / total
     old_var = jnp.where(norm.count > 0, norm.std**2 - var_floor, 0.0)
     m2 = old_var * norm.count + batch_var * n + delta**2 * norm.count * n / total
-    return ObsNormalizer(mean, jnp.sqrt(m2 / total + var_floor), total)
+    return ObsNormaliser(mean, jnp.sqrt(m2 / total + var_floor), total)
 
 
-def rebase_normalizer(params: PolicyParams, old: ObsNormalizer, new: ObsNormalizer) -> PolicyParams:
+def rebase_normaliser(params: PolicyParams, old: ObsNormaliser, new: ObsNormaliser) -> PolicyParams:
     """First-layer weights that make ``policy_dist(params', new, .) == policy_dist(params, old, .)``.
 
     With ``W' = W * (s'/s)[:, None]`` and ``b' = b + ((m' - m)/s) @ W``,
@@ -117,7 +117,7 @@ def rebase_normalizer(params: PolicyParams, old: ObsNormalizer, new: ObsNormaliz
     return params._replace(layers=((w_new, b_new), *rest))
 
 
-def policy_dist(params: PolicyParams, norm: ObsNormalizer, obs: jax.Array) -> tuple[jax.Array, jax.Array]:
+def policy_dist(params: PolicyParams, norm: ObsNormaliser, obs: jax.Array) -> tuple[jax.Array, jax.Array]:
     """``obs [..., obs_dim] -> (mean [..., act_dim], log_std [..., act_dim])``."""
     h = (obs - norm.mean) / norm.std
     *hidden, (w_out, b_out) = params.layers
@@ -166,18 +166,18 @@ def entropy(log_std: jax.Array) -> jax.Array:
     return jnp.sum(log_std + 0.5 * (_LOG_2PI + 1.0), axis=-1)
 
 
-def sample(params: PolicyParams, norm: ObsNormalizer, obs: jax.Array, key: jax.Array) -> jax.Array:
+def sample(params: PolicyParams, norm: ObsNormaliser, obs: jax.Array, key: jax.Array) -> jax.Array:
     """``a ~ N(mean(obs), std^2)``, ``[..., act_dim]`` (not clipped: the env clips)."""
     mean, log_std = policy_dist(params, norm, obs)
     return mean + jnp.exp(log_std) * jax.random.normal(key, mean.shape, mean.dtype)
 
 
-def mean_action(params: PolicyParams, norm: ObsNormalizer, obs: jax.Array) -> jax.Array:
+def mean_action(params: PolicyParams, norm: ObsNormaliser, obs: jax.Array) -> jax.Array:
     """The deterministic action ``mean(obs)``, ``[..., act_dim]`` (for evaluation)."""
     return policy_dist(params, norm, obs)[0]
 
 
-def policy_fn(params_and_norm: tuple[PolicyParams, ObsNormalizer], obs: jax.Array, key: jax.Array) -> jax.Array:
+def policy_fn(params_and_norm: tuple[PolicyParams, ObsNormaliser], obs: jax.Array, key: jax.Array) -> jax.Array:
     """``rollout.collect``'s ``policy_fn``: ``((params, norm), obs [N, obs_dim], key) -> [N, act_dim]``."""
     params, norm = params_and_norm
     return sample(params, norm, obs, key)
@@ -185,7 +185,7 @@ def policy_fn(params_and_norm: tuple[PolicyParams, ObsNormalizer], obs: jax.Arra
 
 def trpo_objectives(
     params_old: PolicyParams,
-    norm: ObsNormalizer,
+    norm: ObsNormaliser,
     obs: jax.Array,
     action: jax.Array,
     advantages: jax.Array,
@@ -284,7 +284,7 @@ def explained_variance(pred: jax.Array, target: jax.Array) -> jax.Array:
 
 # --- rllab's batch step: advantages, TRPO, baseline ------------------------------------------------
 def advantages(
-    norm: ObsNormalizer, baseline: jax.Array, batch, *, discount: jax.Array | float, gae_lambda: jax.Array | float
+    norm: ObsNormaliser, baseline: jax.Array, batch, *, discount: jax.Array | float, gae_lambda: jax.Array | float
 ) -> tuple[jax.Array, jax.Array, jax.Array, jax.Array]:
     """rllab's targets of a batch ``[N, T, ...]`` (a :class:`olbo_jax.rollout.Transition`, real or imagined):
     ``(baseline features, values, normalised GAE advantages, discounted returns)``, leaves ``[N, T, ...]``.
@@ -296,7 +296,7 @@ def advantages(
     values = baseline_predict(baseline, features)
     adv = trpo_lib.gae_advantages(batch.reward, values, batch.done, discount=discount, gae_lambda=gae_lambda)
     returns = trpo_lib.discounted_returns(batch.reward, batch.done, discount=discount)
-    return features, values, trpo_lib.normalize_advantages(adv), returns
+    return features, values, trpo_lib.normalise_advantages(adv), returns
 
 
 def trpo_batch_update(
@@ -317,7 +317,7 @@ def trpo_batch_update(
     :func:`advantages`; the TRPO step on :func:`trpo_objectives` (``clipped_actions``: the batch stores the
     executed, clipped actions, as real episodes do; imagined batches store the Gaussian samples); with
     ``update_normaliser`` (MF-TRPO: a real batch) the batch's observations are folded into ``obs_norm``
-    and the policy rebased (:func:`rebase_normalizer`, the policy unchanged); last, the baseline refitted
+    and the policy rebased (:func:`rebase_normaliser`, the policy unchanged); last, the baseline refitted
     to this batch's discounted returns, on the features under the normaliser now in use.
 
     Args:
@@ -335,8 +335,8 @@ def trpo_batch_update(
         state.trpo_state, state.policy, surrogate_fn=surrogate_fn, kl_fn=kl_fn, hparams=trpo_hparams
     )
     if update_normaliser:
-        new_norm = normalizer_update(norm, batch.obs)
-        params = rebase_normalizer(params, norm, new_norm)
+        new_norm = normaliser_update(norm, batch.obs)
+        params = rebase_normaliser(params, norm, new_norm)
         norm = new_norm
         features = baseline_features((batch.obs - norm.mean) / norm.std)
     baseline = baseline_fit(features, returns, baseline_reg)

@@ -100,7 +100,7 @@ def _discounted_cumsum(x: jax.Array, done: jax.Array, rate: float | jax.Array) -
     return jnp.moveaxis(ys, 0, -1)
 
 
-def normalize_advantages(advantages: jax.Array, eps: float = 1e-8) -> jax.Array:
+def normalise_advantages(advantages: jax.Array, eps: float = 1e-8) -> jax.Array:
     """``(A - mean A) / (std A + eps)`` over all entries (rllab's ``center_adv=True``)."""
     return (advantages - advantages.mean()) / (advantages.std() + eps)
 

@@ -56,7 +56,7 @@ def _params(key, log_std=(-1.0, -0.5)) -> aug.AugmentedParams:
 
 
 def _obs_norm():
-    return pol.ObsNormalizer(jnp.array([0.2, -0.1]), jnp.array([1.5, 0.7]), jnp.array(10.0))
+    return pol.ObsNormaliser(jnp.array([0.2, -0.1]), jnp.array([1.5, 0.7]), jnp.array(10.0))
 
 
 def _model_mean_np(params, norm, s, a, k):
@@ -229,7 +229,7 @@ def _trpo_case(key):
     reward = lambda s, a, s1: -jnp.sum(jnp.square(s1 - jnp.array([1.0, 0.5])), -1)  # noqa: E731
     batch, member = aug.imagine(params, obs_norm, norm, reward, start, jax.random.fold_in(key, 2), horizon=5)
     returns = trpo_lib.discounted_returns(batch.reward, batch.done, discount=0.9)
-    return params, norm, obs_norm, batch, member, trpo_lib.normalize_advantages(returns)
+    return params, norm, obs_norm, batch, member, trpo_lib.normalise_advantages(returns)
 
 
 def _tree_dist(a, b) -> float:

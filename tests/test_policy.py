@@ -38,7 +38,7 @@ def test_default_architecture_is_two_tanh_layers_of_32():
 
 def test_policy_dist_is_a_tanh_mlp_with_normalised_inputs():
     params = _random_policy(jax.random.PRNGKey(1))
-    norm = pol.ObsNormalizer(jnp.array([1.0, -2.0, 0.5]), jnp.array([2.0, 0.5, 1.0]), jnp.array(10.0))
+    norm = pol.ObsNormaliser(jnp.array([1.0, -2.0, 0.5]), jnp.array([2.0, 0.5, 1.0]), jnp.array(10.0))
     obs = jax.random.normal(jax.random.PRNGKey(2), (5, 3))
     (w0, b0), (w1, b1) = [(np.asarray(w), np.asarray(b)) for w, b in params.layers]
     h = np.tanh(((np.asarray(obs) - [1.0, -2.0, 0.5]) / [2.0, 0.5, 1.0]) @ w0 + b0)
@@ -86,7 +86,7 @@ def test_kl_matches_quadrature_and_vanishes_at_equality():
 
 def test_sample_moments_and_policy_fn_in_collect():
     params = _random_policy(jax.random.PRNGKey(3), obs_dim=2)
-    norm = pol.normalizer_init(2)
+    norm = pol.normaliser_init(2)
     obs = jnp.tile(jnp.array([[0.5, -0.2]]), (20000, 1))
     a = jax.jit(pol.sample)(params, norm, obs, jax.random.PRNGKey(4))
     mean, log_std = jax.jit(pol.policy_dist)(params, norm, obs[:1])
@@ -101,25 +101,25 @@ def test_sample_moments_and_policy_fn_in_collect():
     assert tr.action.shape == (3, 5, 2) and tr.obs.shape == (3, 5, 2)
 
 
-def test_normalizer_running_stats_equal_the_pooled_stats():
+def test_normaliser_running_stats_equal_the_pooled_stats():
     x1 = jax.random.normal(jax.random.PRNGKey(6), (4, 50, 3)) * jnp.array([1.0, 3.0, 0.01]) + 2.0
     x2 = jax.random.normal(jax.random.PRNGKey(7), (30, 3)) - 1.0
     floor = 1e-4
-    update = jax.jit(functools.partial(pol.normalizer_update, var_floor=floor))
-    norm = update(update(pol.normalizer_init(3), x1), x2)
+    update = jax.jit(functools.partial(pol.normaliser_update, var_floor=floor))
+    norm = update(update(pol.normaliser_init(3), x1), x2)
     pooled = np.concatenate([np.asarray(x1).reshape(-1, 3), np.asarray(x2)]).astype(np.float64)
     np.testing.assert_allclose(norm.mean, pooled.mean(0), rtol=1e-5, atol=1e-5)
     np.testing.assert_allclose(norm.std, np.sqrt(pooled.var(0) + floor), rtol=1e-4)
     assert float(norm.count) == 230
 
 
-def test_rebase_normalizer_preserves_the_policy():
+def test_rebase_normaliser_preserves_the_policy():
     params = _random_policy(jax.random.PRNGKey(8))
-    old = pol.ObsNormalizer(jnp.array([0.1, 0.2, -0.3]), jnp.array([1.5, 0.7, 2.0]), jnp.array(5.0))
-    new = pol.ObsNormalizer(jnp.array([1.0, -2.0, 0.5]), jnp.array([0.3, 4.0, 1.1]), jnp.array(9.0))
+    old = pol.ObsNormaliser(jnp.array([0.1, 0.2, -0.3]), jnp.array([1.5, 0.7, 2.0]), jnp.array(5.0))
+    new = pol.ObsNormaliser(jnp.array([1.0, -2.0, 0.5]), jnp.array([0.3, 4.0, 1.1]), jnp.array(9.0))
     obs = 3.0 * jax.random.normal(jax.random.PRNGKey(9), (10, 3))
     before = jax.jit(pol.policy_dist)(params, old, obs)
-    after = jax.jit(lambda p: pol.policy_dist(pol.rebase_normalizer(p, old, new), new, obs))(params)
+    after = jax.jit(lambda p: pol.policy_dist(pol.rebase_normaliser(p, old, new), new, obs))(params)
     np.testing.assert_allclose(after[0], before[0], rtol=1e-4, atol=1e-5)
     np.testing.assert_allclose(after[1], before[1])
 
@@ -158,7 +158,7 @@ def test_baseline_fit_of_non_finite_data_falls_back_to_zero():
 @pytest.mark.parametrize("clipped", [False, True])
 def test_trpo_objectives_at_the_old_params(clipped):
     params = _random_policy(jax.random.PRNGKey(12))
-    norm = pol.normalizer_init(3)
+    norm = pol.normaliser_init(3)
     obs = jax.random.normal(jax.random.PRNGKey(13), (64, 3))
     action = jnp.clip(pol.sample(params, norm, obs, jax.random.PRNGKey(14)), -1, 1)
     adv = jax.random.normal(jax.random.PRNGKey(15), (64,))

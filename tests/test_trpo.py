@@ -69,7 +69,7 @@ def test_gae_matches_rllab_process_samples():
     # lambda = 1 (rllab's default): advantages are returns minus values
     adv1 = T.gae_advantages(r, v, d, discount=gamma, gae_lambda=1.0)
     np.testing.assert_allclose(adv1, T.discounted_returns(r, d, discount=gamma) - v, rtol=1e-4, atol=1e-4)
-    z = T.normalize_advantages(adv)
+    z = T.normalise_advantages(adv)
     np.testing.assert_allclose([z.mean(), z.std()], [0.0, 1.0], atol=1e-5)
 
 
@@ -79,11 +79,11 @@ def _problem(key, obs_dim=3, act_dim=2, hidden=(8,), n=256):
     k_init, k_obs, k_act, k_adv = jax.random.split(key, 4)
     params = pol.policy_init(k_init, obs_dim, act_dim, pol.GaussianMLPPolicy(hidden=hidden))
     params = params._replace(log_std=jnp.linspace(-0.3, 0.2, act_dim).astype(params.log_std.dtype))
-    norm = pol.normalizer_init(obs_dim)
+    norm = pol.normaliser_init(obs_dim)
     obs = jax.random.normal(k_obs, (n, obs_dim))
     action = pol.sample(params, norm, obs, k_act)
     # advantages that favour the first action coordinate: a direction TRPO can find
-    adv = T.normalize_advantages(action[:, 0] + 0.3 * jax.random.normal(k_adv, (n,)))
+    adv = T.normalise_advantages(action[:, 0] + 0.3 * jax.random.normal(k_adv, (n,)))
     return params, norm, obs, action, adv
 
 
