@@ -2,9 +2,11 @@
 
 Modules (one per concept of the paper): ``envs`` (the tasks), ``rollout`` (real MJX episodes with OU
 noise), ``buffer`` (FIFO replay), ``dynamics`` (the ensemble, the losses of section 4.1, ``fit``,
-``imagine``), ``policy`` (Gaussian MLP, linear baseline), ``trpo`` (the natural-gradient step),
-``mf_trpo``, ``stage`` (the stage of section 5), ``sweep`` (vmap and sharding), ``config``, ``train``
-(the host loop), ``theory`` (sections 3-4 exactly on finite MDPs).
+``imagine``), ``policy`` (Gaussian MLP, linear baseline, rllab's TRPO batch update), ``trpo`` (the
+natural-gradient step), ``augmented`` (the augmented policy of appendix E.1), ``mf_trpo``, ``algorithms``
+(the registry of algorithm specs), ``phases`` (the run's state and the stage's phases), ``olbo`` (OLBO's
+joint phase, section 5), ``stage`` (the stage of section 5, composed from an algorithm's spec), ``sweep``
+(vmap and sharding), ``config``, ``train`` (the host loop), ``theory`` (sections 3-4 exactly on finite MDPs).
 
 The names below (and every module, by ``from olbo_jax import trpo`` etc.) are re-exported lazily, so ``import olbo_jax`` stays cheap (MJX loads on first use).
 """
@@ -28,6 +30,8 @@ _EXPORTS = {
     "Config": ("olbo_jax.config", "Config"),
     "make_config": ("olbo_jax.config", "make_config"),
     "make_stage": ("olbo_jax.stage", "make_stage"),
+    "AlgorithmSpec": ("olbo_jax.algorithms", "AlgorithmSpec"),
+    "register_algorithm": ("olbo_jax.algorithms", "register"),
     "TrainState": ("olbo_jax.stage", "TrainState"),
     "Sweep": ("olbo_jax.sweep", "Sweep"),
 }

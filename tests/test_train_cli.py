@@ -9,11 +9,22 @@ from pathlib import Path
 
 import pytest
 
+from olbo_jax import algorithms
 from olbo_jax.config import ALGOS, SWEEPABLE
 
 from helpers import SMOKE, assert_pinned, metrics, olbo, without_times
 
-BASELINES = [a for a in ALGOS if a not in ("olbo", "mb-trpo")]
+# every registered algorithm: those of one model loss (or none) train the shared smoke run; those that take
+# their losses from --model-loss train two in one run
+ONE_LOSS = [a for a in algorithms.names() if not algorithms.get(a).losses_from_config]
+SEVERAL_LOSSES = [a for a in algorithms.names() if algorithms.get(a).losses_from_config]
+
+
+def _pinned(name: str, algo: str, rows: list[dict]) -> None:
+    """The built-in algorithms' metrics are pinned to the bit; one registered since has no pinned file."""
+    if algo in ALGOS:
+        assert_pinned(name, rows)
+
 
 REQUIRED = {
     "seed": int, "stage": int, "run": int, "env_steps": int, "eval_return": float, "train_return": float,
@@ -24,7 +35,7 @@ MODEL_KEYS = {"model_train_loss": float, "model_holdout_loss": float, "imagined_
               "imagined_return_median": float, "imagined_obs_zmax": float}
 
 
-@pytest.mark.parametrize("algo", BASELINES)
+@pytest.mark.parametrize("algo", ONE_LOSS)
 def test_each_algorithm_trains_and_writes_its_files(smoke_run, algo):
     out = smoke_run(algo)
     meta = json.loads((out / "config.json").read_text())
@@ -34,7 +45,7 @@ def test_each_algorithm_trains_and_writes_its_files(smoke_run, algo):
     assert meta["devices"]
     rows = metrics(out)
     assert [r["stage"] for r in rows] == [0, 1]
-    schema = dict(REQUIRED, **(MODEL_KEYS if algo != "mf-trpo" else {}))
+    schema = dict(REQUIRED, **(MODEL_KEYS if algorithms.get(algo).model else {}))
     for r in rows:
         for key, typ in schema.items():
             assert isinstance(r[key], typ), (key, r.get(key))
@@ -43,18 +54,19 @@ def test_each_algorithm_trains_and_writes_its_files(smoke_run, algo):
     steps = [r["env_steps"] for r in rows]
     assert steps[0] > 0 and steps[1] == 2 * steps[0]  # every stage spends the same real budget
     assert sorted(p.name for p in (out / "checkpoints").iterdir()) == ["1", "2"]
-    assert_pinned(f"smoke-swimmer-{algo}", rows)
+    _pinned(f"smoke-swimmer-{algo}", algo, rows)
 
 
-def test_mb_trpo_trains_several_model_losses_in_one_run(tmp_path):
+@pytest.mark.parametrize("algo", SEVERAL_LOSSES)
+def test_mb_trpo_trains_several_model_losses_in_one_run(tmp_path, algo):
     out = tmp_path / "run"
-    proc = olbo("train", *SMOKE, "--algo", "mb-trpo", "--model-loss", "l1", "mse", "--seeds", "0", "--out", str(out))
+    proc = olbo("train", *SMOKE, "--algo", algo, "--model-loss", "l1", "mse", "--seeds", "0", "--out", str(out))
     assert proc.returncode == 0, proc.stderr
     rows = metrics(out)
     assert [(r["stage"], r["model_loss"], r["seed"]) for r in rows] == [(0, "l1", 0), (0, "mse", 0), (1, "l1", 0), (1, "mse", 0)]
     assert rows[0]["train_return"] == rows[1]["train_return"]  # one seed: the same first data
     assert rows[0]["model_train_loss"] != rows[1]["model_train_loss"]
-    assert_pinned("smoke-swimmer-mb-trpo-l1-mse", rows)
+    _pinned(f"smoke-swimmer-{algo}-l1-mse", algo, rows)
 
 
 def test_model_based_budget_is_the_papers(smoke_run):
