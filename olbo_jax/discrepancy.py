@@ -157,8 +157,13 @@ def g_values(
     first step of each window). The gradient w.r.t. the model flows through ``V(M^(s, a))``.
     """
     batch = batch if batch.obs.ndim == 2 else _first_step(batch)
+    return _predictions_and_g(critic, model, normaliser, batch)[1]
+
+
+def _predictions_and_g(critic, model, normaliser, batch) -> tuple[jax.Array, jax.Array]:
+    """``(M^(s, a) [E, B, obs], G [E, B])`` on one step of real transitions."""
     pred = dynamics.predict(model, normaliser, batch.obs, batch.action)  # [E, B, obs]
-    return critic_value(critic, pred) - critic_value(critic, batch.next_obs)
+    return pred, critic_value(critic, pred) - critic_value(critic, batch.next_obs)
 
 
 def epsilons(g: jax.Array) -> tuple[jax.Array, jax.Array]:
@@ -219,13 +224,8 @@ def norm_bound(lipschitz: jax.Array, model_error: jax.Array, discount: jax.Array
 
 
 def bound_metrics(
-    critic: CriticState,
-    model: dynamics.Params,
-    normaliser: dynamics.Normaliser,
-    batch: Transition,
-    *,
-    discount: jax.Array | float,
-    delta: jax.Array | float,
+    critic: CriticState, model: dynamics.Params, normaliser: dynamics.Normaliser, batch: Transition, *,
+    discount: jax.Array | float, delta: jax.Array | float,
 ) -> dict[str, jax.Array]:
     """Both bounds on real transitions ``[B, ...]``, averaged over members.
 
@@ -233,8 +233,7 @@ def bound_metrics(
     :func:`lipschitz_estimate` on the real next states and the predictions), ``model_l2_error``
     (``E ||M^(s, a) - s'_real||_2`` in raw state units) and ``norm_bound`` (eq. (4.2) with them).
     """
-    pred = dynamics.predict(model, normaliser, batch.obs, batch.action)  # [E, B, obs]
-    g = critic_value(critic, pred) - critic_value(critic, batch.next_obs)
+    pred, g = _predictions_and_g(critic, model, normaliser, batch)
     eps_1, eps_max = epsilons(g)
     lipschitz = lipschitz_estimate(critic, jnp.concatenate([batch.next_obs[None], pred], 0))
     error = jnp.sqrt(jnp.sum(jnp.square(pred - batch.next_obs), -1)).mean()
