@@ -378,29 +378,6 @@ def _require(ok: bool, field: str, message: str) -> None:
         raise ConfigError(f"{field.replace('_', '-')}: {message}")
 
 
-def _validate_algorithm(config: Config) -> None:
-    """The rules of ``config.algo``'s spec (:mod:`olbo_jax.algorithms`): a model loss list for the algorithms
-    that take their norms from it alone; no collection phase to evaluate in and no discrepancy loss without
-    a model."""
-    spec = config.spec
-    _require(
-        spec.model or not config.eval_with_collect,
-        "eval_with_collect", f"{config.algo} has no collection phase to evaluate in (it collects inside its TRPO steps)",
-    )
-    _require(
-        spec.model or all(v == 0 for v in config.dg_coef),
-        "dg_coef", f"the discrepancy loss needs a model-based algorithm, not {config.algo}",
-    )
-    if spec.losses_from_config:
-        _require(len(config.model_loss) > 0, "model_loss", f"{config.algo} needs one or more of {', '.join(MODEL_LOSSES)}")
-        for v in config.model_loss:
-            _require(v in MODEL_LOSSES, "model_loss", f"one of {', '.join(MODEL_LOSSES)}, got {v!r}")
-        _require(len(set(config.model_loss)) == len(config.model_loss), "model_loss", "losses must be distinct")
-    else:
-        takers = ", ".join(n for n in algorithms.names() if algorithms.get(n).losses_from_config)
-        _require(not config.model_loss, "model_loss", f"only {takers} takes it, not {config.algo}")
-
-
 def validate(config: Config) -> None:
     """Raises :class:`ConfigError` naming the first field that cannot run. Nothing compiles before this."""
     for f in dataclasses.fields(Config):
@@ -424,7 +401,6 @@ def validate(config: Config) -> None:
     _require(len(set(config.seeds)) == len(config.seeds), "seeds", "seeds must be distinct")
     for s in config.seeds:
         _require(isinstance(s, int) and not isinstance(s, bool) and 0 <= s < 2**31, "seeds", f"seeds are integers in [0, 2^31), got {s!r}")
-    _validate_algorithm(config)
     for name in ("warmup_stages", "dg_critic_stages"):
         _require(getattr(config, name) >= 0, name, f"must be >= 0, got {getattr(config, name)}")
     _require(
@@ -472,3 +448,27 @@ def validate(config: Config) -> None:
         for v in values:
             _require(isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v), name, f"expected a number, got {v!r}")
             _require(ok(v), name, f"must be {text}, got {v}")
+    _validate_algorithm(config)
+
+
+def _validate_algorithm(config: Config) -> None:
+    """The rules that depend on ``config.algo``, read off its spec (:mod:`olbo_jax.algorithms`): a model
+    loss list for the algorithms that take their norms from it alone; no collection phase to evaluate in and
+    no discrepancy loss without a model."""
+    spec = config.spec
+    _require(
+        spec.model or not config.eval_with_collect,
+        "eval_with_collect", f"{config.algo} has no collection phase to evaluate in (it collects inside its TRPO steps)",
+    )
+    _require(
+        spec.model or all(v == 0 for v in config.dg_coef),
+        "dg_coef", f"the discrepancy loss needs a model-based algorithm, not {config.algo}",
+    )
+    if spec.losses_from_config:
+        _require(len(config.model_loss) > 0, "model_loss", f"{config.algo} needs one or more of {', '.join(MODEL_LOSSES)}")
+        for v in config.model_loss:
+            _require(v in MODEL_LOSSES, "model_loss", f"one of {', '.join(MODEL_LOSSES)}, got {v!r}")
+        _require(len(set(config.model_loss)) == len(config.model_loss), "model_loss", "losses must be distinct")
+    else:
+        takers = ", ".join(n for n in algorithms.names() if algorithms.get(n).losses_from_config)
+        _require(not config.model_loss, "model_loss", f"only {takers} takes it, not {config.algo}")
