@@ -28,12 +28,14 @@ from typing import Any, Callable, NamedTuple
 import jax.numpy as jnp
 from flax import struct
 
+from olbo_jax import algorithms
 from olbo_jax.norms import NORMS
 
-ALGOS = ("l1-mb-trpo", "l2-mb-trpo", "mse-mb-trpo", "mf-trpo", "olbo", "mb-trpo")
-# model-loss norm of each model-based algorithm (section 5: the three baselines differ only here);
-# ``mb-trpo`` takes its norms from ``Config.model_loss``, several of them in one program
-MODEL_NORM = {"l1-mb-trpo": "l1", "l2-mb-trpo": "l2", "mse-mb-trpo": "mse", "olbo": "l1"}
+# the built-in algorithms (olbo_jax.algorithms; algorithms.names() lists any registered since)
+ALGOS = algorithms.names()
+# model-loss norm of each built-in algorithm with a fixed one (section 5: the three baselines differ only
+# here); ``mb-trpo`` takes its norms from ``Config.model_loss``, several of them in one program
+MODEL_NORM = {n: s.model_norm for n in ALGOS if (s := algorithms.get(n)).model_norm is not None}
 MODEL_LOSSES = NORMS  # the model loss norms, in the order HParams.model_loss indexes (olbo_jax.norms)
 
 # what each preset is for (``olbo train --help``). A preset is declared by its line here and its values
@@ -261,12 +263,18 @@ class Config:
         return cls(**kwargs)
 
     @property
+    def spec(self) -> algorithms.AlgorithmSpec:
+        """The registered spec of ``algo`` (:mod:`olbo_jax.algorithms`)."""
+        return algorithms.get(self.algo)
+
+    @property
     def is_model_based(self) -> bool:
-        return self.algo != "mf-trpo"
+        return self.spec.model
 
     @property
     def is_olbo(self) -> bool:
-        return self.algo == "olbo"
+        """The state carries ``pi~``'s model noise (OLBO's joint phase, appendix E.1)."""
+        return self.spec.model_noise
 
     @property
     def uses_discrepancy(self) -> bool:
@@ -281,7 +289,8 @@ class Config:
     @property
     def model_losses(self) -> tuple[str, ...]:
         """The loss norm of every run's model, one entry per run group (``mb-trpo``: ``model_loss``)."""
-        return self.model_loss if self.algo == "mb-trpo" else (MODEL_NORM.get(self.algo, "l1"),)
+        spec = self.spec
+        return self.model_loss if spec.losses_from_config else (spec.model_norm or "l1",)
 
     @property
     def model_norm(self) -> str:
@@ -350,7 +359,7 @@ def sweep_runs(config: Config) -> list[dict[str, Any]]:
         for combo in itertools.product(*(getattr(config, n) for n in SWEEPABLE)):
             for seed in config.seeds:
                 run = {"run": len(runs), "seed": int(seed), **dict(zip(SWEEPABLE, combo))}
-                if config.algo == "mb-trpo":
+                if config.spec.losses_from_config:
                     run["model_loss"] = loss
                 runs.append(run)
     return runs
@@ -411,8 +420,8 @@ def make_config(env: str, algo: str, preset: str = "paper", **overrides: Any) ->
 
     if env not in envs.names():
         raise ConfigError(f"unknown env {env!r}; known envs: {', '.join(envs.names())}")
-    if algo not in ALGOS:
-        raise ConfigError(f"unknown algorithm {algo!r}; known algorithms: {', '.join(ALGOS)}")
+    if algo not in algorithms.names():
+        raise ConfigError(f"unknown algorithm {algo!r}; known algorithms: {', '.join(algorithms.names())}")
     unknown = sorted(set(overrides) - set(_FIELDS))
     if unknown:
         raise ConfigError(f"unknown config field(s): {', '.join(unknown)}")
@@ -496,19 +505,23 @@ def validate(config: Config) -> None:
 
 
 def _validate_algorithm(config: Config) -> None:
-    """The rules that depend on ``config.algo``."""
+    """The rules that depend on ``config.algo``, read off its spec (:mod:`olbo_jax.algorithms`): a model
+    loss list for the algorithms that take their norms from it alone; no collection phase to evaluate in and
+    no discrepancy loss without a model."""
+    spec = config.spec
     _require(
-        config.is_model_based or not config.eval_with_collect,
-        "eval_with_collect", "mf-trpo has no collection phase to evaluate in (it collects inside its TRPO steps)",
+        spec.model or not config.eval_with_collect,
+        "eval_with_collect", f"{config.algo} has no collection phase to evaluate in (it collects inside its TRPO steps)",
     )
     _require(
-        config.is_model_based or all(v == 0 for v in config.dg_coef),
-        "dg_coef", "the discrepancy loss needs a model-based algorithm, not mf-trpo",
+        spec.model or all(v == 0 for v in config.dg_coef),
+        "dg_coef", f"the discrepancy loss needs a model-based algorithm, not {config.algo}",
     )
-    if config.algo == "mb-trpo":
-        _require(len(config.model_loss) > 0, "model_loss", f"mb-trpo needs one or more of {', '.join(MODEL_LOSSES)}")
+    if spec.losses_from_config:
+        _require(len(config.model_loss) > 0, "model_loss", f"{config.algo} needs one or more of {', '.join(MODEL_LOSSES)}")
         for v in config.model_loss:
             _require(v in MODEL_LOSSES, "model_loss", f"one of {', '.join(MODEL_LOSSES)}, got {v!r}")
         _require(len(set(config.model_loss)) == len(config.model_loss), "model_loss", "losses must be distinct")
     else:
-        _require(not config.model_loss, "model_loss", f"only mb-trpo takes it, not {config.algo}")
+        takers = ", ".join(n for n in algorithms.names() if algorithms.get(n).losses_from_config)
+        _require(not config.model_loss, "model_loss", f"only {takers} takes it, not {config.algo}")
