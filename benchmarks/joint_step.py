@@ -208,6 +208,8 @@ def main(argv=None) -> None:
     parser.add_argument("--repeats", type=int, default=None)
     parser.add_argument("--variants", nargs="+", default=["block", "shared"], choices=["block", "shared"])
     parser.add_argument("--profile", action="store_true", help="also trace each step with jax.profiler")
+    parser.add_argument("--no-flops", action="store_true",
+                        help="skip XLA's FLOP counts (the same on any machine; they cost compiles)")
     parser.add_argument("--profile-calls", type=int, default=3)
     args = parser.parse_args(argv)
     hidden = tuple(args.hidden or ((64, 64) if args.small else (500, 500)))
@@ -217,13 +219,15 @@ def main(argv=None) -> None:
     shapes = {"obs": 17, "act": 6, "ensemble": 5, "hidden": list(hidden), "batch": trajectories * args.horizon,
               "cg_iters": 10, "max_backtracks": 15}
     device = jax.devices()[0].device_kind
-    product = model_product_gflop(case)  # either variant has one model-sized CG (block's policy CG is tiny)
+    nan = {"reference": float("nan"), "optimised": float("nan")}
+    # either variant has one model-sized CG (block's policy CG is tiny)
+    product = nan if args.no_flops else model_product_gflop(case)
     for variant in args.variants:
         results = {}
         for name, step in STEPS.items():
             fn = jax.jit(lambda *c, step=step: step(*c, block_cg=variant == "block"))
             compiled = fn.lower(*case).compile()
-            counted = _gflop(fn, *case)
+            counted = float("nan") if args.no_flops else _gflop(fn, *case)
             ms = 1e3 * median_time(compiled, *case, repeats=repeats)
             results[name] = compiled(*case)
             new, info = results[name]
