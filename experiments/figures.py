@@ -89,7 +89,7 @@ FIGURES = {
                   for variant, overrides in (("", {"olbo_block_cg": False}), ("-block-cg", {"olbo_block_cg": True}))
                   for seeds in ((0,), (1, 2), (3, 4))],
     # not a figure of the paper: the search of a sample-efficient L1-MB-TRPO at 1000-step episodes
-    # (experiments/sample_efficiency.py, docs/experiments/sample-efficiency.md). Seeds 0-4 only: the chosen
+    # (experiments/sample_efficiency.py). Seeds 0-4 only: the chosen
     # arm is reported on seeds 100-104, which no arm saw. Each arm is one program that also sweeps GAE's
     # lambda (0.95, the usual choice at long horizons, and the paper's 1.0); the evaluation runs in the
     # collection scan (eval_with_collect), one 1000-step scan a stage fewer

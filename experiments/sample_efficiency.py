@@ -11,8 +11,9 @@ evaluation return at its last point (200k real steps); nothing of seeds 100-104 
 :func:`heldout` then trains that arm at that lambda on :data:`HELDOUT_SEEDS`, alone on the device first (its
 wall time is the method's), then the paper preset at 1000-step episodes (``horizon1000``'s L1-MB-TRPO job) on
 the same seeds, and writes the choice beside them (``h1000h-choice.json``), so the held-out comparison is
-between equal seeds. The ``sample-efficient`` preset (:mod:`olbo_jax.config`) is the chosen arm's settings;
-``tests/test_experiments.py`` checks that the preset and the committed held-out run's config agree.
+between equal seeds. ``report`` writes ``sample-efficiency.md``: every arm's row (the search's whole table,
+not only the chosen arm's), the held-out rows with their wall times, the Welch test of the chosen arm
+against the paper preset on the held-out seeds, and the held-out curves beside Brax SAC's.
 """
 
 from __future__ import annotations
