@@ -91,11 +91,11 @@ def rollout_row(engine: str, episodes: tuple[int, int], steps: int) -> dict:
 def stage_row(engine: str, env: str, preset: str, seeds: int = 1, algo: str = "l1-mb-trpo", **overrides) -> dict:
     """First and steady ``algo`` stage of ``seeds`` vmapped runs, per phase (``time_*`` seconds); OLBO's
     are joint stages (``warmup_stages=0``)."""
+    from benchmarks.stage_profile import timing_overrides
     from olbo_jax import config as cfg
     from olbo_jax.sweep import Sweep
 
-    if algo == "olbo":
-        overrides = {"warmup_stages": 0, **overrides}
+    overrides = {**timing_overrides(algo), **overrides}
     config = cfg.make_config(env, algo, preset, seeds=tuple(range(seeds)), stages=2, physics=engine, **overrides)
     sweep = Sweep(config)
     state = sweep.init()

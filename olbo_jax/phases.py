@@ -288,13 +288,8 @@ def real_iteration(s: Setup, state: TrainState, hp: HParams) -> tuple[TrainState
     )
     mf_hp = mf_trpo.MFTRPOHParams(discount=hp.discount, gae_lambda=hp.gae_lambda, trpo=trpo_hparams(hp))
     state, m = mf_trpo.mf_trpo_iteration(state, key, mf_hp, env=s.env, config=mf_config)
-    metrics = {
-        "batch_return": m["return"],
-        "kl": m["kl_after"],
-        "surrogate_gain": m["surrogate_after"] - m["surrogate_before"],
-        "accepted": m["accepted"].astype(jnp.float32),
-    }
-    return state, metrics
+    info = trpo_lib.TRPOInfo(*(m[name] for name in trpo_lib.TRPOInfo._fields))  # the step's info, as returned
+    return state, {"batch_return": m["return"], **trpo_metrics(info)}
 
 
 def iteration_metrics(m: Metrics, model_based: bool) -> Metrics:
