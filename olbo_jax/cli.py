@@ -122,7 +122,8 @@ def _build_parser() -> argparse.ArgumentParser:
         "train",
         help="train a sweep (seeds x hyperparameters) of one algorithm on one env",
         description="Train; writes config.json, metrics.jsonl and checkpoints/ in --out. Exit status: 0 done, "
-        "2 bad input (nothing written), 3 non-finite values (the last good checkpoint kept), 4 a write error, "
+        "2 bad input (nothing written), 3 non-finite values or unstable physics (the last good checkpoint "
+        "kept), 4 a write error, "
         "130 stopped by SIGINT/SIGTERM at a stage boundary (checkpoint saved; --resume continues).",
     )
     paper = cfg.Config()
@@ -144,7 +145,8 @@ def _build_parser() -> argparse.ArgumentParser:
                        help="also write every metric of every run as TensorBoard scalars in DIR/tensorboard/, "
                        "one folder per seed and hyperparameters (needs the tensorboard extra)")
     train.add_argument("--on-nonfinite", choices=("stop", "mask"), default="stop",
-                       help="a NaN or Inf in a run: stop everything (exit 3, default) or mask that run and carry on")
+                       help="a NaN or Inf in a run, or its physics diverging in a real episode: stop everything (exit 3, "
+                       "default) or mask that run and carry on")
     train.add_argument("--compile-cache", default=None, metavar="DIR|off",
                        help="JAX's persistent compilation cache (default: $JAX_COMPILATION_CACHE_DIR, else "
                        "$XDG_CACHE_HOME/olbo-jax/xla): a rerun of the same shapes skips most compiling; off: none")

@@ -122,6 +122,7 @@ def mf_trpo_iteration(
     )
     metrics = {
         "return": rollout.episode_returns(batch).mean(),
+        "physics_unstable": rollout.physics_unstable(batch),
         "explained_variance": explained,
         "entropy": pol.entropy(state.policy.log_std),
         **info._asdict(),

@@ -37,6 +37,18 @@ from olbo_jax.config import Config, HParams
 
 Metrics = dict[str, jax.Array]
 
+# the metrics that several phases of a stage report and the stage adds up (any other is one phase's):
+# the real env steps that met unstable physics (olbo_jax.envs.physics), in collection, evaluation and
+# MF-TRPO's batches
+COUNTS = ("physics_unstable",)
+
+
+def merge(into: dict, m: dict) -> dict:
+    """``into`` updated with a phase's metrics ``m``, the :data:`COUNTS` added up."""
+    for k, v in m.items():
+        into[k] = into[k] + v if k in COUNTS and k in into else v
+    return into
+
 
 @struct.dataclass
 class TrainState:
@@ -174,12 +186,13 @@ def collect(s: Setup, state: TrainState, hp: HParams, stage: jax.Array | None = 
         s.env, mean_policy, (state.policy, state.obs_norm), keys,
         num_episodes=sizes, episode_length=s.config.episode_length, ou_theta=hp.ou_theta, ou_sigma=sigmas,
     )
-    metrics = {"train_return": rollout.episode_returns(batch).mean()}
+    metrics = {"train_return": rollout.episode_returns(batch).mean(),
+               "physics_unstable": sum(rollout.physics_unstable(b) for b in (batch, *evaluation))}
     if evaluation:
         metrics.update(eval_return=rollout.episode_returns(evaluation[0]).mean(), eval_env_steps=state.env_steps)
     norm = pol.normaliser_update(state.obs_norm, batch.obs)
     state = state.replace(
-        buffer=buffer_lib.add(state.buffer, rollout.flatten(batch)),
+        buffer=buffer_lib.add(state.buffer, rollout.flatten(rollout.stored(batch))),
         obs_norm=norm,
         policy=pol.rebase_normaliser(state.policy, state.obs_norm, norm),
         env_steps=state.env_steps + batch.reward.size,
@@ -289,13 +302,14 @@ def real_iteration(s: Setup, state: TrainState, hp: HParams) -> tuple[TrainState
     mf_hp = mf_trpo.MFTRPOHParams(discount=hp.discount, gae_lambda=hp.gae_lambda, trpo=trpo_hparams(hp))
     state, m = mf_trpo.mf_trpo_iteration(state, key, mf_hp, env=s.env, config=mf_config)
     info = trpo_lib.TRPOInfo(*(m[name] for name in trpo_lib.TRPOInfo._fields))  # the step's info, as returned
-    return state, {"batch_return": m["return"], **trpo_metrics(info)}
+    return state, {"batch_return": m["return"], "physics_unstable": m["physics_unstable"], **trpo_metrics(info)}
 
 
 def iteration_metrics(m: Metrics, model_based: bool) -> Metrics:
     """Means over a phase's TRPO iterations: ``trpo_*``, the batch return, ``dg_*`` and ``olbo_*`` as named."""
-    batch_keys = {"batch_return", "batch_return_median", "batch_obs_zmax"}
+    batch_keys = {"batch_return", "batch_return_median", "batch_obs_zmax", *COUNTS}
     metrics = {(k if k.startswith(("dg_", "olbo_")) else f"trpo_{k}"): v.mean() for k, v in m.items() if k not in batch_keys}
+    metrics.update({k: m[k].sum() for k in COUNTS if k in m})  # counts over the iterations' real batches
     # model-based: the return of imagined batches; mf-trpo: of the real batches (its exploration)
     metrics["imagined_return" if model_based else "train_return"] = m["batch_return"].mean()
     if model_based:  # means over the phase's batches of each batch's median return and largest |z|
@@ -337,4 +351,5 @@ def evaluate(s: Setup, state: TrainState, hp: HParams, stage: jax.Array | None =
             num_episodes=s.config.eval_episodes, episode_length=s.config.episode_length, ou_sigma=0.0,
         )
         metrics["eval_return"] = rollout.episode_returns(batch).mean()
+        metrics["physics_unstable"] = rollout.physics_unstable(batch)
     return state.replace(stage=state.stage + 1), metrics

@@ -1,4 +1,4 @@
-"""Real MJX rollouts with Ornstein-Uhlenbeck exploration noise (appendix E.4.1).
+"""Real rollouts (on any physics engine) with Ornstein-Uhlenbeck exploration noise (appendix E.4.1).
 
 ``collect`` runs ``N`` episodes of ``T`` steps in parallel, all inside one ``lax.scan`` (no host round
 trip per step), and returns a :class:`Transition` pytree with leaves ``[N, T, ...]``; ``collect_groups``
@@ -28,6 +28,8 @@ class Transition(NamedTuple):
     """A batch of transitions; leaves ``[..., dim]`` with any leading axes (``[N, T]`` from ``collect``).
 
     ``done`` is 1.0 at an episode's last step (a time limit: the state after it is not terminal).
+    ``unstable`` (real episodes only, ``None`` elsewhere) is 1.0 where the step met unstable physics
+    (:mod:`olbo_jax.envs.physics`); :func:`physics_unstable` counts them and :func:`stored` drops the field.
     """
 
     obs: jax.Array  # [..., obs_dim]
@@ -35,6 +37,18 @@ class Transition(NamedTuple):
     reward: jax.Array  # [...]
     next_obs: jax.Array  # [..., obs_dim]
     done: jax.Array  # [...]
+    unstable: jax.Array | None = None  # [...]
+
+
+def physics_unstable(transitions: Transition) -> jax.Array:
+    """The number of steps of real ``transitions`` that met unstable physics (0 for an env that does not
+    report it)."""
+    return jnp.zeros(()) if transitions.unstable is None else transitions.unstable.sum()
+
+
+def stored(transitions: Transition) -> Transition:
+    """``transitions`` without the ``unstable`` flags: what the replay buffer and the model see."""
+    return transitions._replace(unstable=None)
 
 
 def flatten(transitions: Transition) -> Transition:
@@ -150,7 +164,8 @@ def collect_groups(
         nxt = jax.vmap(env.step)(state, action)
         # done marks the horizon given here, which may be shorter than the env's own
         done = (nxt.info["steps"] >= horizon).astype(jnp.float32)
-        return (nxt, noise), Transition(state.obs, action, nxt.reward, nxt.obs, done)
+        bad = nxt.metrics.get("physics_unstable", jnp.zeros_like(done))
+        return (nxt, noise), Transition(state.obs, action, nxt.reward, nxt.obs, done, bad)
 
     _, traj = jax.lax.scan(step, (state, noise), jnp.stack(step_keys, axis=1))
     traj = jax.tree_util.tree_map(lambda x: jnp.swapaxes(x, 0, 1), traj)  # [T, N] -> [N, T]

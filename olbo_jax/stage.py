@@ -144,7 +144,7 @@ def _step(stage_phases: tuple[Phase, ...], state: TrainState, hp: HParams, stage
     metrics: Metrics = {}
     for phase in stage_phases:
         state, m = phase(state, hp, stage)
-        metrics.update(m)
+        phases.merge(metrics, m)
     return state, metrics
 
 

@@ -101,16 +101,20 @@ def _rows(sweep, metrics: dict[str, np.ndarray], times: dict[str, float], stage:
     return rows
 
 
-def non_finite(row: dict[str, Any]) -> list[str]:
-    """The quantities of one metrics row that are not finite (a ``finite_*`` flag that is false names
-    the parameters it covers)."""
+def failures(row: dict[str, Any]) -> list[str]:
+    """What failed in one metrics row, each as a phrase: a quantity that is not finite (a ``finite_*`` flag
+    that is false names the parameters it covers), and unstable physics (``physics_unstable``, a count of
+    real env steps whose physics went NaN or diverged: C MuJoCo resets such a world and its numbers stay
+    finite, so the count is what shows it)."""
     bad = []
     for k, v in row.items():
         if k.startswith("finite_"):
             if not v:
-                bad.append(k.removeprefix("finite_") + " parameters")
+                bad.append(f"non-finite {k.removeprefix('finite_')} parameters")
         elif isinstance(v, float) and not np.isfinite(v):
-            bad.append(k)
+            bad.append(f"non-finite {k}")
+    if row.get("physics_unstable", 0) > 0:
+        bad.append(f"unstable physics in {row['physics_unstable']:.0f} real env steps")
     return bad
 
 
@@ -190,7 +194,8 @@ def train(
 ) -> int:
     """Runs (or continues) the sweep of ``config`` in ``out``; returns the exit status.
 
-    0: done. 3: a non-finite loss, metric or parameter (``on_nonfinite="stop"``; the message names the
+    0: done. 3: a non-finite loss, metric or parameter, or unstable physics in a real episode
+    (:func:`failures`; ``on_nonfinite="stop"``; the message names the
     seed, stage and quantity; the checkpoint of the last good stage is kept and nothing of the bad stage
     is written). With ``on_nonfinite="mask"`` a failed run is marked ``"failed": true`` from that stage
     on and the others carry on. 4: a write error (full disk...), reported in one line; the files keep
@@ -274,13 +279,13 @@ def _loop(config, out, sweep, ckpt, *, resume, progress, fused, on_nonfinite, st
                 stop.requested = "deadline"
             rows = _rows(sweep, metrics, times, stage)
             for row in rows:
-                bad = non_finite(row)
+                bad = failures(row)
                 if bad and row["run"] not in failed and on_nonfinite == "stop":
-                    print(f"olbo: non-finite {', '.join(bad)} in seed {row['seed']} (run {row['run']}) at stage "
+                    print(f"olbo: {', '.join(bad)} in seed {row['seed']} (run {row['run']}) at stage "
                           f"{stage}; stopped, the checkpoint after stage {saved} is kept", file=sys.stderr)
                     return EXIT_NONFINITE
                 if bad and row["run"] not in failed:
-                    print(f"olbo: non-finite {', '.join(bad)} in seed {row['seed']} (run {row['run']}) at stage "
+                    print(f"olbo: {', '.join(bad)} in seed {row['seed']} (run {row['run']}) at stage "
                           f"{stage}; masking that run, the others carry on", file=sys.stderr)
                     failed.add(row["run"])
                 if row["run"] in failed:

@@ -8,6 +8,8 @@ MJX's JAX implementation, which is how a CPU checks it.
 
 from __future__ import annotations
 
+import json
+
 import jax
 import jax.numpy as jnp
 import mujoco
@@ -176,3 +178,52 @@ def test_warp_where_it_cannot_run_is_one_line_and_exit_2(tmp_path):
         assert not out.exists()  # nothing written
     res = olbo("rollout", "--env", "swimmer", "--physics", "warp", timeout=120)
     assert res.returncode == 2 and len(res.stderr.strip().splitlines()) == 1, res.stderr
+
+
+# --- unstable physics: seen alike on every engine ----------------------------------------------------------
+
+
+@pytest.mark.parametrize("engine", ENGINES)
+@pytest.mark.parametrize("bad", [np.nan, 1e30])
+def test_unstable_physics_is_flagged_and_restarts_the_world_on_every_engine(engine, bad):
+    """A step from a state with a NaN or a huge velocity: every engine flags it (C MuJoCo through its
+    ``mjWARN_BADQVEL`` counter, JAX and Warp through the same check of the new state), and the world
+    restarts from the model's initial pose, so the observation and reward stay finite; the next step is
+    sound again."""
+    env, reset, step = _env("halfcheetah", engine)
+    state = reset(jax.random.PRNGKey(0))
+    action = jnp.zeros((env.action_size,))
+    assert float(state.metrics["physics_unstable"]) == 0.0
+    assert float(step(state, action).metrics["physics_unstable"]) == 0.0
+    ps = state.pipeline_state
+    broken = state.replace(pipeline_state=ps.replace(qvel=ps.qvel.at[0].set(bad)))
+    nxt = step(broken, action)
+    assert float(nxt.metrics["physics_unstable"]) == 1.0
+    assert np.isfinite(np.asarray(nxt.obs)).all() and np.isfinite(float(nxt.reward))
+    # at rest at qpos0, give or take the few substeps C MuJoCo takes after its reset (it resets at the first)
+    np.testing.assert_allclose(np.asarray(nxt.pipeline_state.qpos), env.mj_model.qpos0, atol=0.05)
+    assert float(step(nxt, action).metrics["physics_unstable"]) == 0.0
+
+
+class _Exploding(envs.Swimmer):
+    """Swimmer whose motors are a billion times stronger: its first pushed step fails MuJoCo's checks."""
+
+    def __init__(self, **kwargs):
+        super().__init__(**kwargs)
+        self.mj_model.actuator_gear[:, 0] *= 1e9
+
+
+def test_a_run_whose_physics_explodes_stops_or_is_masked_like_a_nan(tmp_path, capsys):
+    """Unstable physics in real episodes counts into ``physics_unstable`` and fails the run as a NaN does:
+    exit 3 naming seed, stage and physics with nothing of the bad stage written, or ``mask``."""
+    from olbo_jax import train
+
+    envs.register("exploding-swimmer", _Exploding, overwrite=True)
+    config = make_config("exploding-swimmer", "l1-mb-trpo", "smoke", seeds=(0,), stages=1, physics="mujoco")
+    assert train.train(config, tmp_path / "stop", progress=False) == train.EXIT_NONFINITE
+    line = [l for l in capsys.readouterr().err.splitlines() if "unstable" in l][0]
+    assert "seed 0" in line and "stage 0" in line and "physics" in line, line
+    assert not (tmp_path / "stop" / "metrics.jsonl").read_text().strip()
+    assert train.train(config, tmp_path / "mask", progress=False, on_nonfinite="mask") == train.EXIT_OK
+    (row,) = [json.loads(l) for l in (tmp_path / "mask" / "metrics.jsonl").read_text().splitlines()]
+    assert row["failed"] and row["physics_unstable"] > 0

@@ -76,7 +76,7 @@ class MjxEnv(brax_base.Env):
         ctrlrange = jnp.asarray(mj_model.actuator_ctrlrange, jnp.float32)
         self._ctrl_lo, self._ctrl_hi = ctrlrange[:, 0], ctrlrange[:, 1]
         kin = physics_lib.Kinematics(
-            jnp.zeros((mj_model.nq,)), jnp.zeros((mj_model.nv,)), jnp.zeros((len(bodies), 3))
+            jnp.zeros((mj_model.nq,)), jnp.zeros((mj_model.nv,)), jnp.zeros((len(bodies), 3)), jnp.zeros(())
         )
         self._obs_size = int(jax.eval_shape(self._observe, kin, jax.random.PRNGKey(0)).shape[-1])
 
@@ -107,13 +107,17 @@ class MjxEnv(brax_base.Env):
         physics_state, kin = self.engine.reset(qpos, qvel)
         zero = jnp.zeros(())
         info = {"steps": jnp.zeros((), jnp.int32), "rng": rng}
-        return State(pipeline_state=physics_state, obs=self._observe(kin, ko), reward=zero, done=zero, metrics={}, info=info)
+        metrics = {"physics_unstable": kin.unstable}
+        return State(pipeline_state=physics_state, obs=self._observe(kin, ko), reward=zero, done=zero, metrics=metrics,
+                     info=info)
 
     def step(self, state: State, action: jax.Array) -> State:
         """One env step: ``n_frames`` physics steps under ``ctrl = lo + (a + 1) / 2 (hi - lo)``.
 
         ``action`` is ``[action_size]`` in [-1, 1] (clipped). The reward is ``self.reward`` of the observed
         transition, so model-based training scores imagined transitions exactly as the env does.
+        ``metrics["physics_unstable"]`` is 1.0 where the step met unstable physics, which restarted the
+        world from the model's initial state (:mod:`olbo_jax.envs.physics`).
         """
         a = jnp.clip(action, -1.0, 1.0)
         ctrl = self._ctrl_lo + 0.5 * (a + 1.0) * (self._ctrl_hi - self._ctrl_lo)
@@ -124,7 +128,8 @@ class MjxEnv(brax_base.Env):
         done = (steps >= self.episode_length).astype(jnp.float32)
         info = {**state.info, "steps": steps, "rng": rng}
         return state.replace(
-            pipeline_state=physics_state, obs=obs, reward=self.reward(state.obs, a, obs), done=done, info=info
+            pipeline_state=physics_state, obs=obs, reward=self.reward(state.obs, a, obs), done=done,
+            metrics={**state.metrics, "physics_unstable": kin.unstable}, info=info,
         )
 
     # --- task definition ----------------------------------------------------------------------------

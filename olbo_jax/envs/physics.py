@@ -6,6 +6,17 @@ observation and reward are written once for every engine. An engine is ``reset(q
 kin)`` and ``step(state, ctrl) -> (state, kin)``: ``n_frames`` physics steps, then the positions and
 velocities of the new state (rllab called ``forward`` after stepping).
 
+Unstable physics is seen alike on every engine. C MuJoCo checks ``qpos``, ``qvel`` and ``qacc`` at every
+physics step (``mj_checkPos``, ``mj_checkVel``, ``mj_checkAcc``: a NaN, an infinity or a magnitude over
+``mjMAXVAL`` = 1e10), and where one fails it raises the world's warning counter (``mjWARN_BADQPOS``,
+``BADQVEL``, ``BADQACC``), prints a warning and resets the world to the model's initial state, so that its
+reward stays finite. MJX's JAX and Warp implementations check nothing (a NaN runs on). So every engine
+reports ``Kinematics.unstable``, 1.0 for a world whose env step met unstable physics (C MuJoCo: a counter
+rose in that step; JAX and Warp: the same test applied to the state after the step, which then restarts
+from the model's initial state as C MuJoCo's does), and the env passes it on as
+``State.metrics["physics_unstable"]``. Training counts those steps per stage (the metric
+``physics_unstable``) and treats a stage with any as it treats a NaN (``olbo train --on-nonfinite``).
+
 =======  ==================================================================  ============================
 engine   what steps the physics                                              where it is fast
 =======  ==================================================================  ============================
@@ -54,8 +65,15 @@ class PhysicsUnavailable(ValueError):
     """The engine asked for cannot run here (no warp-lang, no CUDA device); the message says why."""
 
 
+# MuJoCo's bound on a sane qpos, qvel or qacc entry (mjMAXVAL in mjmodel.h), and the warnings its checks raise
+MAX_VALUE = 1e10
+_UNSTABLE_WARNINGS = [int(w) for w in (mujoco.mjtWarning.mjWARN_BADQPOS, mujoco.mjtWarning.mjWARN_BADQVEL,
+                                       mujoco.mjtWarning.mjWARN_BADQACC)]
+
+
 class Kinematics(NamedTuple):
-    """What a task may observe after a step: ``qpos [nq]``, ``qvel [nv]``, ``com_vel [n_bodies, 3]``.
+    """What a task may observe after a step: ``qpos [nq]``, ``qvel [nv]``, ``com_vel [n_bodies, 3]``, and
+    ``unstable []``, 1.0 where the step met unstable physics (the module docstring), else 0.0.
 
     ``com_vel[i]`` is the world-frame linear velocity of the centre of mass of the task's ``i``-th tracked
     body, ``mujoco.mj_objectVelocity(m, d, mjOBJ_BODY, id, res, 0)[3:]`` (rllab's ``get_body_comvel``).
@@ -64,6 +82,14 @@ class Kinematics(NamedTuple):
     qpos: jax.Array
     qvel: jax.Array
     com_vel: jax.Array
+    unstable: jax.Array
+
+
+def unstable(*arrays: jax.Array) -> jax.Array:
+    """1.0 where any entry of ``arrays`` (one world's) fails MuJoCo's check: NaN, infinite or over
+    :data:`MAX_VALUE` in magnitude; else 0.0."""
+    bad = [jnp.any(~(jnp.abs(x) <= MAX_VALUE)) for x in arrays]  # NaN compares false
+    return jnp.stack(bad).any().astype(jnp.float32)
 
 
 @struct.dataclass
@@ -225,7 +251,7 @@ class JaxEngine:
         self._roots = [int(m.body_rootid[b]) for b in self.bodies]
         self._data0 = mjx.make_data(self.mjx_model, device=device)
 
-    def _refresh(self, d: mjx.Data) -> tuple[mjx.Data, Kinematics]:
+    def _refresh(self, d: mjx.Data, bad: jax.Array) -> tuple[mjx.Data, Kinematics]:
         """Positions and COM velocities of the current ``qpos, qvel``.
 
         After ``mjx.step`` the kinematic quantities still belong to the start of the last substep (as after
@@ -233,22 +259,26 @@ class JaxEngine:
         """
         m = self.mjx_model
         d = mjx.com_vel(m, mjx.com_pos(m, mjx.kinematics(m, d)))
-        return d, Kinematics(d.qpos, d.qvel, com_velocities(d.cvel, d.xipos, d.subtree_com, self.bodies, self._roots))
+        com_vel = com_velocities(d.cvel, d.xipos, d.subtree_com, self.bodies, self._roots)
+        return d, Kinematics(d.qpos, d.qvel, com_vel, bad)
 
     def reset(self, qpos: jax.Array, qvel: jax.Array) -> tuple[mjx.Data, Kinematics]:
-        return self._refresh(self._data0.replace(qpos=qpos, qvel=qvel))
+        return self._refresh(self._data0.replace(qpos=qpos, qvel=qvel), jnp.zeros((), jnp.float32))
 
     def step(self, d: mjx.Data, ctrl: jax.Array) -> tuple[mjx.Data, Kinematics]:
         m = self.mjx_model
         d = jax.lax.fori_loop(0, self.n_frames, lambda _, x: mjx.step(m, x), d.replace(ctrl=ctrl))
-        return self._refresh(d)
+        bad = unstable(d.qpos, d.qvel, d.qacc)
+        # an unstable world restarts from the model's initial state, as C MuJoCo's does
+        d = jax.tree_util.tree_map(lambda a, b: jnp.where(bad > 0, a, b), self._data0.replace(ctrl=ctrl), d)
+        return self._refresh(d, bad)
 
 
 class _FlatEngine(abc.ABC):
     """An engine that steps a flat batch of worlds from their :class:`PhysicsState` (:func:`per_world`).
 
     Subclasses define ``_flat(nstep, qpos, qvel, act, warm, time, ctrl) -> (qpos, qvel, act, warm, time,
-    com_vel)`` on ``[W, ...]`` arrays; ``nstep`` 0 only computes the kinematics of the given state.
+    com_vel, unstable)`` on ``[W, ...]`` arrays; ``nstep`` 0 only computes the kinematics of the given state.
     """
 
     name: str
@@ -263,11 +293,12 @@ class _FlatEngine(abc.ABC):
 
     @abc.abstractmethod
     def _flat(self, nstep: int, qpos, qvel, act, warm, time, ctrl) -> tuple[jax.Array, ...]:
-        """The engine's step of ``W`` worlds (``[W, ...]`` arrays in, the same out, plus ``com_vel``)."""
+        """The engine's step of ``W`` worlds (``[W, ...]`` arrays in, the same out, plus ``com_vel`` and
+        ``unstable``)."""
 
     def _split(self, out: tuple[jax.Array, ...]) -> tuple[PhysicsState, Kinematics]:
-        qpos, qvel, act, warm, time, com_vel = out
-        return PhysicsState(qpos, qvel, act, warm, time), Kinematics(qpos, qvel, com_vel)
+        qpos, qvel, act, warm, time, com_vel, bad = out
+        return PhysicsState(qpos, qvel, act, warm, time), Kinematics(qpos, qvel, com_vel, bad)
 
     def reset(self, qpos: jax.Array, qvel: jax.Array) -> tuple[PhysicsState, Kinematics]:
         m = self.mj_model
@@ -328,6 +359,10 @@ class WarpEngine(_FlatEngine):
                     d = mjx.step(m, d)
             else:  # MJX's JAX step traced once, not nstep times
                 d = jax.lax.fori_loop(0, nstep, lambda _, x: mjx.step(m, x), d)
+            bad = unstable(d.qpos, d.qvel, d.qacc) if nstep else jnp.zeros((), jnp.float32)
+            if nstep:  # an unstable world restarts from the model's initial state, as C MuJoCo's does
+                d = d.replace(**{f: jnp.where(bad > 0, getattr(d0, f), getattr(d, f))
+                                 for f in ("qpos", "qvel", "act", "qacc_warmstart", "time")})
             d = mjx.com_pos(m, mjx.kinematics(m, d))
             # Warp has no com_vel: each tracked body's cvel is the sum of cdof_j qvel_j over the dofs that
             # move it (all at the root's subtree COM), written into a full [nbody, 6] so that the tracked
@@ -335,7 +370,7 @@ class WarpEngine(_FlatEngine):
             cvel = jnp.zeros((m.nbody, 6)).at[jnp.asarray(self.bodies)].set(
                 (self._mask[:, :, None] * (d.qvel[:, None] * d.cdof)).sum(1))  # a sum, not a TF32 matmul
             com_vel = com_velocities(cvel, d.xipos, d.subtree_com, self.bodies, self._roots)
-            return d.qpos, d.qvel, d.act, d.qacc_warmstart, d.time, com_vel
+            return d.qpos, d.qvel, d.act, d.qacc_warmstart, d.time, com_vel, bad
 
         return jax.vmap(world)(qpos, qvel, act, warm, time, ctrl)
 
@@ -346,7 +381,9 @@ class MujocoEngine(_FlatEngine):
     A ``jax.pure_callback`` (stateless: state and controls in, next state out) loads each world's state
     into the batch, runs ``n_frames`` ``mj_step`` and the position and velocity stages of the new state,
     and copies the state and the tracked bodies' COM velocities back, in float64 inside and float32 in JAX.
-    One batch of each size is kept per process (its calls are serialised).
+    One batch of each size is kept per process (its calls are serialised). A world is ``unstable`` when its
+    ``mjWARN_BADQPOS``, ``BADQVEL`` or ``BADQACC`` counter rose during the call; MuJoCo has reset that
+    world already (and printed its warning).
     """
 
     name = "mujoco"
@@ -376,6 +413,9 @@ class MujocoEngine(_FlatEngine):
                                  ("time", time), ("ctrl", ctrl)):
                 if value.size:
                     b.bind(field)[:] = np.asarray(value, np.float64).reshape(b.bind(field).shape)
+            # each world's counters [W, mjNWARNING, (lastinfo, number)], zeroed: MuJoCo's reset of an unstable
+            # world zeroes them and then counts that one warning, so a count does not accumulate
+            b.warning[:] = 0
             if nstep:
                 b.step(nstep=nstep, stage=mujoco.mjtStage.mjSTAGE_VEL)
             else:
@@ -383,11 +423,13 @@ class MujocoEngine(_FlatEngine):
             com_vel = com_velocities(b.bind("cvel"), b.bind("xipos"), b.bind("subtree_com"), self.bodies, self._roots)
             out = [np.array(b.bind(f), np.float32).reshape(x.shape) for f, x in
                    (("qpos", qpos), ("qvel", qvel), ("act", act), ("qacc_warmstart", warm), ("time", time))]
-        return (*out, com_vel.astype(np.float32))
+            bad = (b.warning[:, _UNSTABLE_WARNINGS, 1] > 0).any(axis=1).astype(np.float32)
+        return (*out, com_vel.astype(np.float32), bad)
 
     def _flat(self, nstep, qpos, qvel, act, warm, time, ctrl):
         shapes = tuple(jax.ShapeDtypeStruct(x.shape, jnp.float32) for x in (qpos, qvel, act, warm, time))
-        shapes += (jax.ShapeDtypeStruct((qpos.shape[0], len(self.bodies), 3), jnp.float32),)
+        shapes += (jax.ShapeDtypeStruct((qpos.shape[0], len(self.bodies), 3), jnp.float32),
+                   jax.ShapeDtypeStruct((qpos.shape[0],), jnp.float32))
         return jax.pure_callback(functools.partial(self._host, nstep), shapes, qpos, qvel, act, warm, time, ctrl)
 
 
