@@ -49,12 +49,30 @@ def shared_sweep(config):
     return _SWEEPS[config]
 
 
-# --- metrics pinned to the bit ---------------------------------------------------------------------------------------
+# --- metrics pinned to the bit where the machine matches, checked by what must hold everywhere -----------------
 PINNED = Path(__file__).parent / "data" / "pinned"
+
+# What a stage-0 row computes before training amplifies rounding: the data of the initial policy
+# (``train_return``) and the model fitted on it (its losses). Across CPUs they agree to a relative
+# PRE_TRAINING_RTOL. Measured on the seven pinned runs, pins written on an AVX2 CPU (x86-64, jax 0.10.2):
+# on an AVX-512 CPU at most 2.0e-4 (noisy-halfcheetah's train_return: its contacts amplify the first
+# actions' last bits over an episode), the swimmer runs at most 3e-7; with XLA limited to AVX
+# (``--xla_cpu_max_isa=AVX``) at most 1.0e-4. 2e-3 leaves a margin of 10 over the largest.
+PRE_TRAINING = ("train_return", "model_holdout_loss_before", "model_train_loss", "model_holdout_loss")
+PRE_TRAINING_RTOL = 2e-3
+
+
+def xla_max_isa() -> str | None:
+    """The instruction set XLA's CPU backend is limited to in this process (``--xla_cpu_max_isa``), if any."""
+    for flag in os.environ.get("XLA_FLAGS", "").split():
+        if flag.startswith("--xla_cpu_max_isa="):
+            return flag.split("=", 1)[1].upper()
+    return None
 
 
 def cpu_fingerprint() -> dict:
-    """What decides XLA's CPU arithmetic to the bit: jax and jaxlib versions, the machine, its vector units."""
+    """What decides XLA's CPU arithmetic to the bit: jax and jaxlib versions, the machine, its vector units
+    (and the instruction set XLA is limited to, where ``XLA_FLAGS`` limits it)."""
     import platform
 
     import jax
@@ -68,17 +86,50 @@ def cpu_fingerprint() -> dict:
                 break
     except OSError:
         pass
-    return {"jax": jax.__version__, "jaxlib": jaxlib.__version__, "machine": platform.machine(),
-            "vector": sorted(flags & {"avx", "avx2", "fma", "avx512f", "avx512bw", "avx512_bf16", "amx_bf16"})}
+    fingerprint = {"jax": jax.__version__, "jaxlib": jaxlib.__version__, "machine": platform.machine(),
+                   "vector": sorted(flags & {"avx", "avx2", "fma", "avx512f", "avx512bw", "avx512_bf16", "amx_bf16"})}
+    if xla_max_isa():
+        fingerprint["xla_cpu_max_isa"] = xla_max_isa()
+    return fingerprint
+
+
+def _must_hold(name: str, got: dict, want: dict) -> None:
+    """What a row satisfies on any machine: the same keys; integers, flags, names and hyperparameters
+    exact; every float finite where the pin's is (NaN where it is NaN); stage 0's pre-training quantities
+    within PRE_TRAINING_RTOL; TRPO's KL within its trust region, its acceptance a fraction, losses and
+    standard deviations positive, no unstable physics."""
+    from olbo_jax.config import SWEEPABLE
+
+    where = (name, got.get("stage"), got.get("run"))
+    assert set(got) == set(want), (*where, sorted(set(got) ^ set(want)))
+    for key, value in want.items():
+        g = got[key]
+        if not isinstance(value, float) or key in SWEEPABLE:
+            assert g == value, (*where, key, g, value)
+        elif math.isnan(value):
+            assert isinstance(g, float) and math.isnan(g), (*where, key, g)
+        else:
+            assert isinstance(g, float) and math.isfinite(g), (*where, key, g)
+            if key in PRE_TRAINING and want["stage"] == 0:
+                assert math.isclose(g, value, rel_tol=PRE_TRAINING_RTOL, abs_tol=1e-6), (*where, key, g, value)
+    if "trpo_kl" in got:
+        assert 0 <= got["trpo_kl"] <= got["max_kl"] * (1 + 1e-4), (*where, got["trpo_kl"])
+        assert 0 <= got["trpo_accepted"] <= 1, where
+    for key, g in got.items():
+        if isinstance(g, float) and (key.endswith(("_loss", "_std")) or key.startswith("model_holdout_loss")):
+            assert g >= 0, (*where, key, g)
+    assert got.get("physics_unstable", 0.0) == 0.0, where
 
 
 def assert_pinned(name: str, rows: list[dict]) -> None:
-    """``rows`` (time fields dropped) equal ``tests/data/pinned/<name>.json`` to the bit.
+    """``rows`` (time fields dropped) against ``tests/data/pinned/<name>.json``.
 
-    The file was written by this code's predecessor on the CPU (``OLBO_PIN=write`` rewrites it): a refactoring
-    that keeps behaviour keeps every metric's bits. On a CPU whose fingerprint (:func:`cpu_fingerprint`)
-    differs from the file's, XLA may fuse and vectorise differently, so the values are compared at a relative
-    1e-5 there instead of exactly.
+    The file was written by this code's predecessor (``OLBO_PIN=write`` rewrites it). Where the CPU
+    fingerprint (:func:`cpu_fingerprint`) is the file's, every metric must equal it to the bit: a
+    refactoring that keeps behaviour keeps every number. Elsewhere XLA vectorises and fuses differently, and
+    training amplifies the rounding (an AVX2 pin against AVX arithmetic: stage 1's eval_return moves by up to
+    4x on noisy-halfcheetah, its trpo_kl by 60 %), so each row is checked by :func:`_must_hold`: what a
+    correct run satisfies everywhere, stage 0's pre-training quantities to a measured tolerance.
     """
     path = PINNED / f"{name}.json"
     rows = without_times(rows)
@@ -89,11 +140,8 @@ def assert_pinned(name: str, rows: list[dict]) -> None:
     assert len(rows) == len(pinned["rows"]), name
     exact = pinned["fingerprint"] == cpu_fingerprint()
     for got, want in zip(rows, pinned["rows"]):
-        assert set(got) == set(want), (name, sorted(set(got) ^ set(want)))
-        for key, value in want.items():
-            if isinstance(value, float) and math.isnan(value):
-                assert isinstance(got[key], float) and math.isnan(got[key]), (name, got.get("stage"), key, got[key])
-            elif exact or not isinstance(value, float):
-                assert got[key] == value, (name, got.get("stage"), key, got[key], value)
-            else:
-                assert math.isclose(got[key], value, rel_tol=1e-5, abs_tol=1e-7), (name, got.get("stage"), key, got[key], value)
+        _must_hold(name, got, want)
+        if exact:
+            for key, value in want.items():
+                if not (isinstance(value, float) and math.isnan(value)):
+                    assert got[key] == value, (name, got.get("stage"), key, got[key], value)
