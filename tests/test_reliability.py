@@ -19,7 +19,7 @@ import pytest
 from helpers import SMOKE, metrics, olbo, without_times
 
 ARGS = (*SMOKE, "--algo", "l1-mb-trpo")
-N = 30  # stages: long enough (a smoke stage takes ~50 ms here) that signals land mid-run
+N = 8  # stages: enough that the signals land mid-run (a smoke stage and its checkpoint take a few hundred ms)
 STAGES = ("--stages", str(N))
 
 
