@@ -277,6 +277,7 @@ def imagine(
     horizon: int,
     member_mode: str = "random",
     obs_bound: jax.Array | float = 0.0,
+    unroll: int = 1,
 ) -> tuple[Transition, jax.Array]:
     """Rollouts of ``pi~`` in ``M~``: the next state *is* the model's sample, all steps in one ``lax.scan``.
 
@@ -290,6 +291,7 @@ def imagine(
         env clips an action: the reward and the next step see the bounded state, the transition's
         ``next_obs`` stays the sample (the action part of ``pi~``, whose density the TRPO step takes).
         0 (the default, the paper's) for none.
+      unroll: static, the scan's unroll factor (:func:`olbo_jax.dynamics.imagine_scan`).
     Returns:
       ``(Transition [B, T, ...], member [B, T] int32)``; ``done`` is 1 at the last step (a time limit).
     """
@@ -303,5 +305,5 @@ def imagine(
     return dynamics.imagine_scan(
         next_state, pol.policy_fn, (params.policy, obs_norm), reward_fn, model_normaliser, start_obs, key,
         horizon=horizon, ensemble_size=ensemble_size, member_mode=member_mode, obs_bound=obs_bound,
-        keep_sample=True,
+        keep_sample=True, unroll=unroll,
     )

@@ -170,6 +170,17 @@ class Config:
                                   quick=100, smoke=20)
     cg_iters: int = _field(10, "conjugate-gradient iterations of a natural gradient (E.4.3)", range=_POSITIVE, smoke=5)
     max_backtracks: int = _field(15, "line-search backtracks of a TRPO step (E.4.3)", range=_POSITIVE, smoke=5)
+    # how a TRPO step is run, not what it computes (benchmarks/RESULTS.md, kernels per TRPO step)
+    imagine_unroll: int = _field(
+        1, "unroll factor of the imagined rollout's scan: fewer loop trips per TRPO step, a longer program; "
+        "the same arithmetic, whose last bits XLA may fuse differently", range=_POSITIVE)
+    trpo_fused_gae: bool = _field(
+        False, "a TRPO batch's advantages and returns in one scan, not two (half the loop trips; the same "
+        "arithmetic, whose last bits XLA may fuse differently)")
+    trpo_line_search: str = _field(
+        "sequential", "the TRPO line search: sequential (the candidates in order, stopping at the first "
+        "acceptable) or batched (all max-backtracks candidates in one vmapped pass, the first acceptable taken: "
+        "no loop, more arithmetic; the reported surrogate and KL may differ in their last bits)")
 
     # OLBO (section 5, appendix E.1): warm start, then the alternation of model steps and joint TRPO steps.
     # smoke: OLBO reaches its joint phase at the second stage
@@ -486,6 +497,7 @@ def validate(config: Config) -> None:
         sizes = getattr(config, name)
         _require(len(sizes) > 0 and all(isinstance(h, int) and h > 0 for h in sizes), name, f"positive layer sizes, got {sizes}")
     _require(config.imagine_member in ("random", "fixed"), "imagine_member", "one of random, fixed")
+    _require(config.trpo_line_search in ("sequential", "batched"), "trpo_line_search", "one of sequential, batched")
     _require(
         config.olbo_trpo_iters_per_stage % config.olbo_trpo_steps == 0,
         "olbo_trpo_iters_per_stage",

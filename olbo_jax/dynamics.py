@@ -662,6 +662,7 @@ def imagine(
     noise_std: jax.Array | float = 0.0,
     action_bound: float | None = 1.0,
     obs_bound: jax.Array | float = 0.0,
+    unroll: int = 1,
 ) -> Transition:
     """A batch of imagined trajectories through the ensemble, all ``horizon`` steps in one ``lax.scan``.
 
@@ -682,6 +683,7 @@ def imagine(
         ``None`` feeds the action unclipped. The returned ``action`` is the policy's, unclipped.
       obs_bound: each next state is :func:`bound_obs`'d (before the reward and the next step); traced
         scalar, 0 (the default, the paper's) for none.
+      unroll: static, the scan's unroll factor (:func:`imagine_scan`).
     Returns:
       :class:`Transition` with leaves ``[B, T, ...]``; ``done`` is 1 at the last step (a time limit).
     """
@@ -697,7 +699,7 @@ def imagine(
 
     traj, _ = imagine_scan(
         next_state, policy_fn, policy_params, reward_fn, normaliser, start_obs, key, horizon=horizon,
-        ensemble_size=ensemble_size, member_mode=member_mode, obs_bound=obs_bound, keep_sample=False,
+        ensemble_size=ensemble_size, member_mode=member_mode, obs_bound=obs_bound, keep_sample=False, unroll=unroll,
     )
     return traj
 
@@ -720,6 +722,7 @@ def imagine_scan(
     member_mode: str,
     obs_bound: jax.Array | float,
     keep_sample: bool,
+    unroll: int = 1,
 ) -> tuple[Transition, jax.Array]:
     """The imagined-rollout scan of every caller: :func:`imagine` (the ensemble's mean, or a fixed noise)
     and :func:`olbo_jax.augmented.imagine` (``pi~``'s own samples, appendix E.1).
@@ -731,6 +734,11 @@ def imagine_scan(
     reward ``reward_fn(s, a, s')`` and the next step see the bounded state. The transition's ``next_obs``
     is the bounded state, or with ``keep_sample`` the model's sample itself (the action part of ``pi~``,
     whose density the joint TRPO step takes).
+
+    The keys of every step and its members are drawn before the scan, all ``horizon`` steps at once
+    (:func:`_step_draws`): the same numbers as drawing them step by step, with no random-number kernels
+    in the loop body but the policy's and the model noise's own draws. ``unroll`` (static) is the scan's
+    unroll factor: fewer loop trips (on a GPU each returns its predicate to the host), a larger body.
 
     Returns:
       ``(Transition [B, T, ...], member [B, T] int32)``; ``done`` is 1 at the last step (a time limit).
@@ -745,20 +753,29 @@ def imagine_scan(
     fixed_members = jax.random.randint(key_member, (batch,), 0, ensemble_size)
 
     def step(obs, xs):
-        k, t = xs
-        k_pi, k_member, k_noise = jax.random.split(k, 3)
+        k_pi, k_noise, members, t = xs
         action = policy_fn(policy_params, obs, k_pi)
-        if member_mode == "random":
-            members = jax.random.randint(k_member, (batch,), 0, ensemble_size)
-        else:
-            members = fixed_members
         sample = next_state(obs, action, members, k_noise)
         bounded = bound_obs(normaliser, sample, obs_bound)
         reward = reward_fn(obs, action, bounded)
         done = jnp.full((batch,), t == horizon - 1, jnp.float32)
         return bounded, (Transition(obs, action, reward, sample if keep_sample else bounded, done), members)
 
-    xs = (jax.random.split(key_scan, horizon), jnp.arange(horizon))
-    _, (traj, members) = jax.lax.scan(step, start_obs, xs)
+    xs = (*_step_draws(key_scan, horizon, batch, ensemble_size, member_mode, fixed_members), jnp.arange(horizon))
+    _, (traj, members) = jax.lax.scan(step, start_obs, xs, unroll=unroll)
     swap = lambda x: jnp.swapaxes(x, 0, 1)  # noqa: E731  [T, B] -> [B, T]
     return jax.tree_util.tree_map(swap, traj), swap(members).astype(jnp.int32)
+
+
+def _step_draws(key, horizon: int, batch: int, ensemble_size: int, member_mode: str, fixed_members):
+    """``(k_pi [T], k_noise [T], members [T, B])`` of :func:`imagine_scan`'s steps: step ``t`` splits the
+    ``t``-th of ``horizon`` keys into (policy, member, noise) and, ``"random"``, draws its members from the
+    second. Threefry is integer arithmetic, so a ``vmap`` over the steps draws the same bits as each step
+    drawing its own."""
+
+    def draws(k):
+        k_pi, k_member, k_noise = jax.random.split(k, 3)
+        members = jax.random.randint(k_member, (batch,), 0, ensemble_size) if member_mode == "random" else fixed_members
+        return k_pi, k_noise, members
+
+    return jax.vmap(draws)(jax.random.split(key, horizon))

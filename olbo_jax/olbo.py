@@ -50,7 +50,8 @@ def joint_optimizer(s: Setup) -> trpo_lib.TRPO:
     """The joint step's TRPO, on :func:`olbo_jax.augmented.blocks` of ``pi~``: one CG per block if
     ``olbo_block_cg``."""
     config = s.config
-    return trpo_lib.trpo(cg_iters=config.cg_iters, max_backtracks=config.max_backtracks, block_cg=config.olbo_block_cg)
+    return trpo_lib.trpo(cg_iters=config.cg_iters, max_backtracks=config.max_backtracks, block_cg=config.olbo_block_cg,
+                         line_search=config.trpo_line_search)
 
 
 def model_step(s: Setup, state: TrainState, hp: HParams, slots: tuple[jax.Array, jax.Array]) -> tuple[TrainState, jax.Array]:
@@ -89,8 +90,9 @@ def joint_iteration(s: Setup, state: TrainState, hp: HParams, policy_ref: pol.Po
     batch, member = augmented.imagine(
         params, state.obs_norm, normaliser, s.env.reward, start, k_imagine,
         horizon=s.config.imagine_horizon, member_mode=s.config.imagine_member, obs_bound=hp.imagine_obs_bound,
+        unroll=s.config.imagine_unroll,
     )
-    features, _, adv, returns = advantages(state, batch, hp)
+    features, _, adv, returns = advantages(state, batch, hp, s.config.trpo_fused_gae)
     new, trpo_state, info = augmented.trpo_step(
         joint_optimizer(s), state.trpo_state, params, state.obs_norm, normaliser, batch, member, adv,
         hparams=trpo_hparams(hp), policy_ref=policy_ref if s.config.olbo_policy_kl else None, delta=hp.kl_radius,

@@ -99,9 +99,10 @@ def all_finite(tree) -> jax.Array:
     return jnp.all(jnp.stack(leaves)) if leaves else jnp.array(True)
 
 
-def advantages(state: TrainState, batch: rollout.Transition, hp: HParams):
+def advantages(state: TrainState, batch: rollout.Transition, hp: HParams, fused_gae: bool = False):
     """:func:`olbo_jax.policy.advantages` of a batch ``[N, T, ...]`` under the run's normaliser and baseline."""
-    return pol.advantages(state.obs_norm, state.baseline, batch, discount=hp.discount, gae_lambda=hp.gae_lambda)
+    return pol.advantages(state.obs_norm, state.baseline, batch, discount=hp.discount, gae_lambda=hp.gae_lambda,
+                          fused_gae=fused_gae)
 
 
 def trpo_metrics(info: trpo_lib.TRPOInfo) -> Metrics:
@@ -237,12 +238,12 @@ def imagined_iteration(s: Setup, state: TrainState, hp: HParams) -> tuple[TrainS
     batch = dynamics.imagine(
         state.model.params, state.model.normaliser, pol.policy_fn, (state.policy, state.obs_norm),
         s.env.reward, start, k_imagine, horizon=s.config.imagine_horizon, member_mode=s.config.imagine_member,
-        obs_bound=hp.imagine_obs_bound,
+        obs_bound=hp.imagine_obs_bound, unroll=s.config.imagine_unroll,
     )
     # imagined actions are the Gaussian samples themselves (the model sees them clipped)
     state, info, _ = pol.trpo_batch_update(
         state, batch, s.optimizer, discount=hp.discount, gae_lambda=hp.gae_lambda, trpo_hparams=trpo_hparams(hp),
-        clipped_actions=False,
+        clipped_actions=False, fused_gae=s.config.trpo_fused_gae,
     )
     metrics = {"batch_return": rollout.episode_returns(batch).mean(), **trpo_metrics(info)}
     metrics.update(imagined_batch_metrics(batch, state.model.normaliser))

@@ -284,18 +284,24 @@ def explained_variance(pred: jax.Array, target: jax.Array) -> jax.Array:
 
 # --- rllab's batch step: advantages, TRPO, baseline ------------------------------------------------
 def advantages(
-    norm: ObsNormaliser, baseline: jax.Array, batch, *, discount: jax.Array | float, gae_lambda: jax.Array | float
+    norm: ObsNormaliser, baseline: jax.Array, batch, *, discount: jax.Array | float, gae_lambda: jax.Array | float,
+    fused_gae: bool = False,
 ) -> tuple[jax.Array, jax.Array, jax.Array, jax.Array]:
     """rllab's targets of a batch ``[N, T, ...]`` (a :class:`olbo_jax.rollout.Transition`, real or imagined):
     ``(baseline features, values, normalised GAE advantages, discounted returns)``, leaves ``[N, T, ...]``.
 
     The values come from ``baseline``, fitted on the *previous* batch: rllab fits after computing the
-    advantages, so a batch's baseline never saw its own returns.
+    advantages, so a batch's baseline never saw its own returns. ``fused_gae`` (static): the advantages and
+    the returns in one scan (:func:`olbo_jax.trpo.gae_and_returns`, half the loop trips), each element
+    computed as apart; inside a whole program XLA may fuse it differently (last bits).
     """
     features = baseline_features((batch.obs - norm.mean) / norm.std)
     values = baseline_predict(baseline, features)
-    adv = trpo_lib.gae_advantages(batch.reward, values, batch.done, discount=discount, gae_lambda=gae_lambda)
-    returns = trpo_lib.discounted_returns(batch.reward, batch.done, discount=discount)
+    if fused_gae:
+        adv, returns = trpo_lib.gae_and_returns(batch.reward, values, batch.done, discount=discount, gae_lambda=gae_lambda)
+    else:
+        adv = trpo_lib.gae_advantages(batch.reward, values, batch.done, discount=discount, gae_lambda=gae_lambda)
+        returns = trpo_lib.discounted_returns(batch.reward, batch.done, discount=discount)
     return features, values, trpo_lib.normalise_advantages(adv), returns
 
 
@@ -310,11 +316,12 @@ def trpo_batch_update(
     clipped_actions: bool,
     update_normaliser: bool = False,
     baseline_reg: jax.Array | float = 1e-5,
+    fused_gae: bool = False,
 ):
     """One TRPO step of the policy on a batch ``[N, T, ...]``, rllab's ``BatchPolopt.train`` body: the one
     batch update of MB-TRPO's imagined batches and MF-TRPO's real ones.
 
-    :func:`advantages`; the TRPO step on :func:`trpo_objectives` (``clipped_actions``: the batch stores the
+    :func:`advantages` (``fused_gae``: in one scan); the TRPO step on :func:`trpo_objectives` (``clipped_actions``: the batch stores the
     executed, clipped actions, as real episodes do; imagined batches store the Gaussian samples); with
     ``update_normaliser`` (MF-TRPO: a real batch) the batch's observations are folded into ``obs_norm``
     and the policy rebased (:func:`rebase_normaliser`, the policy unchanged); last, the baseline refitted
@@ -328,7 +335,7 @@ def trpo_batch_update(
     """
     norm = state.obs_norm
     features, values, adv, returns = advantages(
-        norm, state.baseline, batch, discount=discount, gae_lambda=gae_lambda
+        norm, state.baseline, batch, discount=discount, gae_lambda=gae_lambda, fused_gae=fused_gae
     )
     surrogate_fn, kl_fn = trpo_objectives(state.policy, norm, batch.obs, batch.action, adv, clipped_actions=clipped_actions)
     params, trpo_state, info = optimizer.update(

@@ -12,8 +12,9 @@ policy:
 4. Backtracking: candidates ``theta + ratio^k s``, ``k = 0 .. max_backtracks - 1``; the first with
    ``L > L(theta)`` and ``D <= max_kl`` is taken; if none is, ``theta`` is kept.
 
-All candidates of step 4 are evaluated at once (``vmap``), so the line search costs one batched forward
-pass rather than up to ``max_backtracks`` sequential ones, and it is the same program under ``vmap``.
+Step 4 tries the candidates in order and stops at the first acceptable one (:func:`line_search`, a
+``while_loop``); ``trpo(line_search="batched")`` evaluates all of them in one ``vmap`` instead
+(:func:`batched_line_search`: no loop, more arithmetic) and takes the same candidate.
 
 The step is generic over pytrees and objectives: :func:`trpo` returns an optax-like ``(init, update)``
 pair whose ``update`` takes ``surrogate_fn(params) -> scalar`` and ``kl_fn(params) -> scalar`` closures,
@@ -85,6 +86,26 @@ def gae_advantages(
 def discounted_returns(reward: jax.Array, done: jax.Array, *, discount: float | jax.Array = 0.99) -> jax.Array:
     """``R_t = r_t + gamma R_{t+1}``, cut at ``done``; ``[..., T]``. rllab fits its baseline to these."""
     return _discounted_cumsum(reward, done, discount)
+
+
+def gae_and_returns(
+    reward: jax.Array,
+    value: jax.Array,
+    done: jax.Array,
+    *,
+    discount: float | jax.Array = 0.99,
+    gae_lambda: float | jax.Array = 1.0,
+) -> tuple[jax.Array, jax.Array]:
+    """``(gae_advantages(...), discounted_returns(...))`` of the same ``[..., T]`` batch in one reverse scan
+    (half the loop trips of the two apart): the two recursions are stacked on a new leading axis, each row
+    with its own rate, every element computed as the two apart compute it."""
+    next_value = jnp.concatenate([value[..., 1:], jnp.zeros_like(value[..., :1])], axis=-1)
+    next_value = jnp.where(done > 0, jnp.zeros_like(value), next_value)
+    delta = reward + discount * next_value - value
+    rates = jnp.stack([jnp.asarray(discount * gae_lambda, reward.dtype), jnp.asarray(discount, reward.dtype)])
+    both = _discounted_cumsum(jnp.stack([delta, reward]), jnp.broadcast_to(done, (2, *done.shape)),
+                              rates.reshape((2,) + (1,) * (reward.ndim - 1)))
+    return both[0], both[1]
 
 
 def _discounted_cumsum(x: jax.Array, done: jax.Array, rate: float | jax.Array) -> jax.Array:
@@ -278,9 +299,49 @@ def line_search(
     return new_params, accepted, k.astype(jnp.int32), surrogate_after, kl_after
 
 
-def trpo(cg_iters: int = 10, max_backtracks: int = 15, residual_tol: float = 1e-10, block_cg: bool = False) -> TRPO:
-    """The TRPO step as an optax-like ``(init, update)`` pair; the arguments are static (loop sizes, and
-    ``block_cg``: one CG per block of a tuple of ``params``, module docstring).
+def batched_line_search(
+    surrogate_fn: ScalarFn,
+    kl_fn: ScalarFn,
+    params: PyTree,
+    full_step: PyTree,
+    surrogate_before: jax.Array,
+    *,
+    max_kl: float | jax.Array,
+    backtrack_ratio: float | jax.Array,
+    max_backtracks: int,
+) -> tuple[PyTree, jax.Array, jax.Array, jax.Array, jax.Array]:
+    """:func:`line_search`'s choice, with all ``max_backtracks`` candidates evaluated in one ``vmap``: no
+    loop (one pass of batched kernels), ``max_backtracks`` times the arithmetic of a full step accepted at
+    once. The accepted candidate is the same; its surrogate and KL come from the batched pass, whose
+    reductions XLA may order differently (last bits). Same arguments and returns as :func:`line_search`.
+    """
+    ratios = jnp.asarray(backtrack_ratio) ** jnp.arange(max_backtracks)
+
+    def evaluate(ratio):
+        new = jax.tree_util.tree_map(lambda p, s: p + ratio * s, params, full_step)
+        return surrogate_fn(new), kl_fn(new)
+
+    surrogates, kls = jax.vmap(evaluate)(ratios)
+    ok = (surrogates > surrogate_before) & (kls <= max_kl) & jnp.isfinite(surrogates) & jnp.isfinite(kls)
+    accepted = jnp.any(ok)
+    k = jnp.where(accepted, jnp.argmax(ok), max_backtracks).astype(jnp.int32)
+    pick = jnp.minimum(k, max_backtracks - 1)
+    new_params = jax.tree_util.tree_map(lambda p, s: jnp.where(accepted, p + ratios[pick] * s, p), params, full_step)
+    surrogate_after = jnp.where(accepted, surrogates[pick], surrogate_before)
+    kl_after = jnp.where(accepted, kls[pick], 0.0)
+    return new_params, accepted, k, surrogate_after, kl_after
+
+
+LINE_SEARCHES = {"sequential": line_search, "batched": batched_line_search}
+
+
+def trpo(
+    cg_iters: int = 10, max_backtracks: int = 15, residual_tol: float = 1e-10, block_cg: bool = False,
+    line_search: str = "sequential",
+) -> TRPO:
+    """The TRPO step as an optax-like ``(init, update)`` pair; the arguments are static (loop sizes,
+    ``block_cg``: one CG per block of a tuple of ``params``, module docstring; ``line_search``: a key of
+    :data:`LINE_SEARCHES`, how the candidates of step 4 are evaluated).
 
     ``update(state, params, *, surrogate_fn, kl_fn, hparams=TRPOHParams())`` takes one natural-gradient
     step of ``params`` (any pytree of float arrays): ``surrogate_fn(params) -> scalar`` is maximised,
@@ -299,13 +360,17 @@ def trpo(cg_iters: int = 10, max_backtracks: int = 15, residual_tol: float = 1e-
     """
     if cg_iters <= 0 or max_backtracks <= 0:
         raise ValueError(f"cg_iters and max_backtracks must be positive, got {cg_iters}, {max_backtracks}")
+    if line_search not in LINE_SEARCHES:
+        raise ValueError(f"line_search must be one of {sorted(LINE_SEARCHES)}, got {line_search!r}")
+    search = LINE_SEARCHES[line_search]
 
     def init(params: PyTree) -> TRPOState:
         del params
         return TRPOState(jnp.zeros((), jnp.int32))
 
     def update(state, params, *, surrogate_fn, kl_fn, hparams: TRPOHParams = TRPOHParams()):
-        return _trpo_update(state, params, surrogate_fn, kl_fn, hparams, cg_iters, max_backtracks, residual_tol, block_cg)
+        return _trpo_update(state, params, surrogate_fn, kl_fn, hparams, cg_iters, max_backtracks, residual_tol,
+                            block_cg, search)
 
     return TRPO(init, update)
 
@@ -314,14 +379,15 @@ def _tree_vdot(a: PyTree, b: PyTree) -> jax.Array:
     return sum(jnp.vdot(x, y) for x, y in zip(jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b)))
 
 
-def _trpo_update(state, params, surrogate_fn, kl_fn, hparams, cg_iters, max_backtracks, residual_tol, block_cg=False):
+def _trpo_update(state, params, surrogate_fn, kl_fn, hparams, cg_iters, max_backtracks, residual_tol, block_cg=False,
+                 search=line_search):
     surrogate_before = surrogate_fn(params)
     x, g, fisher = _natural_gradient(surrogate_fn, kl_fn, params, hparams.damping, cg_iters, residual_tol, block_cg)
     shs = _tree_vdot(x, fisher(x))
     step_size = jnp.sqrt(2.0 * hparams.max_kl / (shs + 1e-8))
     step_size = jnp.where(jnp.isfinite(step_size), step_size, 1.0)  # rllab's fallback
     full_step = jax.tree_util.tree_map(lambda v: step_size * v, x)
-    new_params, accepted, k, surrogate_after, kl_after = line_search(
+    new_params, accepted, k, surrogate_after, kl_after = search(
         surrogate_fn,
         kl_fn,
         params,

@@ -234,19 +234,20 @@ def _linear(p):
     return jnp.vdot(p["w"] - P0["w"], G["w"])
 
 
-def _update(surrogate_fn, kl_fn, max_backtracks=15):
-    opt = T.trpo(max_backtracks=max_backtracks)
+def _update(surrogate_fn, kl_fn, max_backtracks=15, line_search="sequential"):
+    opt = T.trpo(max_backtracks=max_backtracks, line_search=line_search)
     hp = T.TRPOHParams(damping=0.0)
     return jax.jit(lambda p: opt.update(opt.init(p), p, surrogate_fn=surrogate_fn, kl_fn=kl_fn, hparams=hp))(P0)
 
 
-def test_line_search_takes_the_first_candidate_inside_the_region():
+@pytest.mark.parametrize("line_search", sorted(T.LINE_SEARCHES))
+def test_line_search_takes_the_first_candidate_inside_the_region(line_search):
     # KL(d) = 0.5 |d|^2 + 50 |d|^4 has Hessian I at d = 0. Along ratio r of the full step, |d|^2 = 0.02 r^2:
     # r = 1:     0.01     + 50 * 4.0e-4         = 0.03     > 0.01, rejected
     # r = 0.8:   0.0064   + 50 * 4.0e-4 * 0.4096 = 0.01459 > 0.01, rejected
     # r = 0.64:  0.004096 + 50 * 4.0e-4 * 0.1678 = 0.00745 <= 0.01, taken: 2 backtracks
     kl_fn = lambda p: 0.5 * _delta2(p) + 50.0 * _delta2(p) ** 2  # noqa: E731
-    new, _, info = _update(_linear, kl_fn)
+    new, _, info = _update(_linear, kl_fn, line_search=line_search)
     assert bool(info.accepted) and int(info.num_backtracks) == 2
     np.testing.assert_allclose(new["w"], P0["w"] + jnp.array([0.64 * np.sqrt(0.02), 0.0]), rtol=1e-5)
     np.testing.assert_allclose(new["b"], P0["b"])
@@ -265,8 +266,9 @@ def test_line_search_takes_the_first_candidate_inside_the_region():
     ],
     ids=["worse", "outside", "nan"],
 )
-def test_no_acceptable_candidate_keeps_the_params(surrogate_fn, kl_fn):
-    new, state, info = _update(surrogate_fn, kl_fn)
+@pytest.mark.parametrize("line_search", sorted(T.LINE_SEARCHES))
+def test_no_acceptable_candidate_keeps_the_params(surrogate_fn, kl_fn, line_search):
+    new, state, info = _update(surrogate_fn, kl_fn, line_search=line_search)
     for a, b in zip(jax.tree_util.tree_leaves(new), jax.tree_util.tree_leaves(P0)):
         np.testing.assert_array_equal(a, b)
     assert not bool(info.accepted) and int(info.num_backtracks) == 15 and int(state.count) == 1
@@ -287,7 +289,21 @@ def test_the_line_search_stops_where_trying_every_candidate_would_choose():
         params, step = {"w": jnp.zeros(2)}, {"w": jnp.array([1.0, 0.0])}
         return fn(surrogate_fn, kl_fn, params, step, jnp.float32(0.0), max_kl=0.01, backtrack_ratio=0.8, max_backtracks=15)
 
-    new, old = (jax.jit(jax.vmap(functools.partial(search, fn)))(scales) for fn in (T.line_search, _reference_line_search))
-    assert [int(k) for k in new[2]] == [0, 3, 9, 15] == [int(k) for k in old[2]]
-    for a, b in zip(jax.tree_util.tree_leaves(new), jax.tree_util.tree_leaves(old)):
+    old = jax.jit(jax.vmap(functools.partial(search, _reference_line_search)))(scales)
+    for fn in T.LINE_SEARCHES.values():
+        new = jax.jit(jax.vmap(functools.partial(search, fn)))(scales)
+        assert [int(k) for k in new[2]] == [0, 3, 9, 15] == [int(k) for k in old[2]]
+        for a, b in zip(jax.tree_util.tree_leaves(new), jax.tree_util.tree_leaves(old)):
+            np.testing.assert_array_equal(a, b)
+
+
+@pytest.mark.parametrize("discount, gae_lambda", [(0.99, 1.0), (0.97, 0.95)])
+def test_gae_and_returns_in_one_scan_are_the_two_apart_to_the_bit(discount, gae_lambda):
+    reward = jax.random.normal(jax.random.PRNGKey(0), (6, 30))
+    value = jax.random.normal(jax.random.PRNGKey(1), (6, 30))
+    done = jnp.zeros((6, 30)).at[:, -1].set(1.0).at[2, 11].set(1.0)  # an episode ending mid-row too
+    hp = dict(discount=jnp.float32(discount), gae_lambda=jnp.float32(gae_lambda))
+    apart = jax.jit(lambda r, v, d, hp: (T.gae_advantages(r, v, d, **hp), T.discounted_returns(r, d, discount=hp["discount"])))
+    fused = jax.jit(lambda r, v, d, hp: T.gae_and_returns(r, v, d, **hp))
+    for a, b in zip(apart(reward, value, done, hp), fused(reward, value, done, hp)):
         np.testing.assert_array_equal(a, b)
