@@ -8,6 +8,11 @@
 * ``final_eval.jsonl`` (``eval_with_collect`` only) holds one object per run: the run's identifying keys
   (``run``, ``seed``, the hyperparameters), ``stage`` (stages done), ``env_steps`` and the final policy's
   ``eval_return``. It is rewritten whole, atomically, each time training ends normally.
+* ``host_times.jsonl`` holds the host's side of each process that trained in the folder, appended as it
+  goes: a ``start`` line (seconds from the process's start to its imports done, the sweep built, the
+  state initialised or restored), a ``save`` line per checkpoint (the seconds it held the loop) and an
+  ``end`` line (the wait for the last save, the process's age at the end). The stages' own wall times are
+  the ``time_*`` fields of ``metrics.jsonl``; together they split a run's wall time.
 """
 
 from __future__ import annotations
@@ -16,6 +21,7 @@ import json
 import math
 import os
 import tempfile
+import time
 from pathlib import Path
 from typing import Any, Iterable
 
@@ -23,6 +29,7 @@ CONFIG_FILE = "config.json"
 METRICS_FILE = "metrics.jsonl"
 FINAL_EVAL_FILE = "final_eval.jsonl"
 CHECKPOINT_DIR = "checkpoints"
+HOST_TIMES_FILE = "host_times.jsonl"
 
 
 class RunDirError(Exception):
@@ -111,8 +118,24 @@ def read_metrics(path: Path) -> list[dict[str, Any]]:
     return rows
 
 
+def process_start() -> float:
+    """The Unix time this process started (Linux: ``/proc/self/stat``), so that start-up counts the
+    interpreter and its imports; elsewhere the time this module was imported."""
+    try:
+        with open("/proc/self/stat") as f:
+            ticks = int(f.read().rsplit(")", 1)[1].split()[19])  # field 22: start time in clock ticks after boot
+        with open("/proc/uptime") as f:
+            uptime = float(f.read().split()[0])
+        return time.time() - uptime + ticks / os.sysconf("SC_CLK_TCK")
+    except (OSError, ValueError, IndexError):
+        return _IMPORTED
+
+
+_IMPORTED = time.time()
+
+
 class MetricsWriter:
-    """Appends whole metrics lines to ``metrics.jsonl``, flushed and fsynced per stage."""
+    """Appends whole JSON lines (``metrics.jsonl``'s rows, ``host_times.jsonl``'s), flushed and fsynced."""
 
     def __init__(self, path: Path):
         self.path = path

@@ -6,6 +6,7 @@ Layout of a run folder ``DIR``::
     DIR/metrics.jsonl    one line per run (seed x hyperparameters) per stage
     DIR/final_eval.jsonl eval_with_collect only: one line per run, the final policy's eval_return
     DIR/checkpoints/N/   orbax checkpoints of the whole sweep state after N stages (the last K kept)
+    DIR/host_times.jsonl the host's side of each process: start-up, each save's hold on the loop, the end
 
 ``train`` validates everything it can before compiling: a folder that already holds a run is refused
 without ``resume``; ``resume`` without a run, or with a config that contradicts the saved one, is refused.
@@ -205,9 +206,11 @@ def train(
     (:mod:`olbo_jax.tblog`; raises :class:`olbo_jax.tblog.MissingExtra` before anything is written when
     tensorboardX is not installed).
     """
+    clock = _HostTimes()
     from olbo_jax.checkpoint import Checkpointer
     from olbo_jax.sweep import Sweep
 
+    clock.mark("imports")
     if on_nonfinite not in ("stop", "mask"):
         raise ValueError(f"on_nonfinite must be 'stop' or 'mask', got {on_nonfinite!r}")
     if tensorboard:
@@ -224,6 +227,7 @@ def train(
     try:
         out.mkdir(parents=True, exist_ok=True)
         sweep = Sweep(config, process_index=process_index, process_count=process_count)
+        clock.mark("sweep")
         if not resume:
             runlog.write_json_atomic(
                 out / runlog.CONFIG_FILE,
@@ -242,7 +246,7 @@ def train(
     with _StopSignals() as stop:
         try:
             return _loop(config, out, sweep, Checkpointer(out / runlog.CHECKPOINT_DIR, keep=config.keep_checkpoints),
-                         resume=resume, progress=progress, fused=fused, on_nonfinite=on_nonfinite, stop=stop,
+                         clock, resume=resume, progress=progress, fused=fused, on_nonfinite=on_nonfinite, stop=stop,
                          deadline=deadline, tensorboard=tensorboard)
         except OSError as err:
             print(f"olbo: write error in {out}: {err.strerror or err}; the files keep their last whole state",
@@ -250,8 +254,35 @@ def train(
             return EXIT_WRITE
 
 
-def _loop(config, out, sweep, ckpt, *, resume, progress, fused, on_nonfinite, stop, deadline, tensorboard) -> int:
+class _HostTimes:
+    """``host_times.jsonl`` (:mod:`olbo_jax.runlog`): seconds from the process's start to each named mark,
+    and the host loop's own costs, so that a run's wall time splits into start-up, stages and saves."""
+
+    def __init__(self):
+        self.start = runlog.process_start()
+        self.marks: dict[str, float] = {}
+        self._writer = None
+
+    def mark(self, name: str) -> None:
+        self.marks[name] = round(time.time() - self.start, 4)
+
+    def open(self, out: Path) -> None:
+        self._writer = runlog.MetricsWriter(out / runlog.HOST_TIMES_FILE)
+
+    def write(self, event: str, **fields) -> None:
+        self._writer.write([{"event": event, **fields}])
+
+    def close(self, **fields) -> None:
+        if self._writer is not None:
+            self.write("end", age_s=round(time.time() - self.start, 4), **fields)
+            self._writer.close()
+
+
+def _first_state(out, sweep, ckpt, clock, resume: bool):
+    """``(state, stages done)``: the newest complete checkpoint's with ``resume`` (if any), else a fresh
+    one; then ``host_times.jsonl``'s start line, start-up being over."""
     state, done = None, 0
+    clock.open(out)
     if resume:
         restored = ckpt.restore_latest(sweep.abstract_state())
         if restored is not None:
@@ -259,6 +290,14 @@ def _loop(config, out, sweep, ckpt, *, resume, progress, fused, on_nonfinite, st
             print(f"olbo: resuming after stage {done}", file=sys.stderr, flush=True)
     if state is None:
         state = sweep.init()
+    jax.block_until_ready(state)
+    clock.mark("state")
+    clock.write("start", process_start=round(clock.start, 3), stages_done=done, **clock.marks)
+    return state, done
+
+
+def _loop(config, out, sweep, ckpt, clock, *, resume, progress, fused, on_nonfinite, stop, deadline, tensorboard) -> int:
+    state, done = _first_state(out, sweep, ckpt, clock, resume)
     metrics_path = out / runlog.METRICS_FILE
     runlog.truncate_metrics(metrics_path, keep_stages_below=done)
     kept = runlog.read_metrics(metrics_path)
@@ -290,7 +329,10 @@ def _loop(config, out, sweep, ckpt, *, resume, progress, fused, on_nonfinite, st
                 live.write(rows)
             last = stage + 1 == config.stages
             if (stage + 1) % config.checkpoint_every == 0 or last or stop.requested:
-                ckpt.save(stage + 1, state)
+                # the stage's metrics are on disk before its checkpoint can be: a resume from it never
+                # lacks them. The save goes on in the background while the next stage runs.
+                blocked = ckpt.save(stage + 1, state)
+                clock.write("save", stage=stage + 1, blocked_s=round(blocked, 4))
                 saved = stage + 1
             good = [r["eval_return"] for r in rows if not r.get("failed")]
             bar.update(stage + 1, rows[0]["env_steps"], float(np.mean(good)) if good else float("nan"))
@@ -310,7 +352,8 @@ def _loop(config, out, sweep, ckpt, *, resume, progress, fused, on_nonfinite, st
         writer.close()
         if live is not None:
             live.close()
-        ckpt.close()
+        waited = ckpt.close()  # the last save completes before the process exits, whatever ends the loop
+        clock.close(close_wait_s=round(waited, 4))
     return EXIT_OK
 
 

@@ -6,6 +6,7 @@ the shared compilation cache), driven through the command line as users drive it
 
 from __future__ import annotations
 
+import json
 import os
 import shutil
 import signal
@@ -66,6 +67,34 @@ def test_sigkill_at_any_moment_then_resume_reproduces_the_run(reference, tmp_pat
     resumed = olbo("train", *ARGS, *STAGES, "--out", str(out), "--resume")
     assert resumed.returncode == 0, resumed.stderr
     assert without_times(metrics(out)) == without_times(metrics(reference))
+
+
+def test_sigkill_during_an_asynchronous_save_then_resume_reproduces_the_run(reference, tmp_path):
+    """Saves are written in the background while the next stage runs: SIGKILL the moment one is in
+    flight (orbax's temporary folder exists), so that it never completes. The resume starts from the
+    newest complete checkpoint and reproduces the uninterrupted run to the bit."""
+    out = tmp_path / "run"
+    proc = _start(out)
+    ckpts, caught = out / "checkpoints", None
+    while proc.poll() is None and caught is None:
+        if ckpts.is_dir():
+            caught = next((p.name for p in os.scandir(ckpts) if ".orbax-checkpoint-tmp" in p.name), None)
+    proc.kill()
+    proc.wait()
+    assert caught is not None, "the run ended before a save was seen in flight"
+    left = {p.name for p in ckpts.iterdir()}
+    complete = sorted(int(n) for n in left if n.isdigit())
+    assert caught in left and int(caught.split(".")[0]) not in complete  # killed mid-save: that one never completed
+    resumed = olbo("train", *ARGS, *STAGES, "--out", str(out), "--resume")
+    assert resumed.returncode == 0, resumed.stderr
+    assert f"resuming after stage {complete[-1]}" in resumed.stderr if complete else "resuming" not in resumed.stderr
+    assert without_times(metrics(out)) == without_times(metrics(reference))
+    # host_times.jsonl: the resumed process's start, a save per stage it ran (each checkpointed), its end
+    events = [json.loads(line) for line in (out / "host_times.jsonl").read_text().splitlines()]
+    last = max(i for i, r in enumerate(events) if r["event"] == "start")
+    start = complete[-1] if complete else 0
+    assert events[last]["stages_done"] == start and events[-1]["event"] == "end"
+    assert [r["stage"] for r in events[last:] if r["event"] == "save"] == list(range(start + 1, N + 1))
 
 
 def test_a_partial_save_a_torn_metrics_line_and_a_damaged_checkpoint_are_passed_over(reference, tmp_path):
