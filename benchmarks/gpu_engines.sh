@@ -6,12 +6,14 @@
 #   bash benchmarks/gpu_engines.sh stash          # with .wp/stash carried: keep its pieces in /tmp/wp
 #   bash benchmarks/gpu_engines.sh tests bench    # with .whl and .wp/first carried (after stash)
 #   bash benchmarks/gpu_engines.sh learn run200k  # later on the same machine (installed already)
+#   bash benchmarks/gpu_engines.sh floor          # with .whl and .wp/first carried (after stash): benchmarks.floor
 #   NO_WARP=1 bash benchmarks/gpu_engines.sh joint # with .whl alone: no warp-lang (jobs on the jax and mujoco engines)
 #
 # Jobs: tests (tests/test_physics.py, Warp cases included), bench (benchmarks.physics_engines, with
 # $BENCH_FLAGS, e.g. "--engines warp mujoco --kinds floor stage"), learn (L1-MB-TRPO HalfCheetah, 5 seeds, 7 stages of 30k
 # steps, on warp then jax: the learning check of benchmarks/RESULTS.md), run200k (the 1-seed 200k run on
-# warp, from a cold compile cache, then again with it warm), joint (benchmarks.joint_step, with $JOINT_FLAGS),
+# warp, from a cold compile cache, then again with it warm), floor (benchmarks.floor with $FLOOR_FLAGS: the stage at
+# its floor, one process, rows into $OUT/floor.jsonl as they are made), joint (benchmarks.joint_step, with $JOINT_FLAGS),
 # h1000 (horizon1000's L1-MB-TRPO and default OLBO jobs, 4 seeds to 200k, one after the other), search (the
 # sample-efficiency search's arms, experiments/sample_efficiency.py, in $SEARCH_PROCS processes sharing the
 # card), heldout (the chosen arm and the paper preset on seeds 100-104, alone). The training jobs stop at a
@@ -57,6 +59,8 @@ while [ $# -gt 0 ]; do
                  --compile-cache /tmp/cc-200k --out /tmp/runs/run200k-$pass > /tmp/runs/run200k-$pass.log 2>&1
                echo "rc $? wall $(python3 -c "import time; print(round(time.time() - $t0, 1))") s" | tee -a /tmp/runs/run200k-$pass.log
              done ;;
+    floor) python3 -m benchmarks.floor --out "$OUT" --budget $(budget 40) ${FLOOR_FLAGS:-} 2>&1 | grep -v "iterations limit" \
+             | tail -c 12000 > "$OUT/floor.log"; tail -c 1500 "$OUT/floor.log" ;;
     joint) python3 -m benchmarks.joint_step ${JOINT_FLAGS:-} 2>&1 | tail -c 12000 > "$OUT/joint.log"; tail -c 1500 "$OUT/joint.log" ;;
     h1000) # the jobs one after the other, or with H1000_PARALLEL=1 each in its own process sharing the card
            jobs=(${H1000_JOBS:-h1000-l1-mb-trpo h1000-olbo-block-cg}); b=$(budget 80)

@@ -498,27 +498,6 @@ def test_sample_start_obs_draws_valid_states():
     assert all(tuple(np.round(r, 5)) in rows for r in np.asarray(s))
 
 
-def _stepwise_imagine(params, nrm, policy_fn, policy_params, reward_fn, s0, key, *, horizon, member_mode, noise_std):
-    """The imagined rollout with every draw made inside its own step (how :func:`dynamics.imagine_scan` drew
-    them before it drew them all ahead of the scan)."""
-    batch, size = s0.shape[0], jax.tree_util.tree_leaves(params)[0].shape[0]
-    key_member, key_scan = jax.random.split(key)
-    fixed = jax.random.randint(key_member, (batch,), 0, size)
-
-    def step(obs, xs):
-        k, t = xs
-        k_pi, k_member, k_noise = jax.random.split(k, 3)
-        action = policy_fn(policy_params, obs, k_pi)
-        members = jax.random.randint(k_member, (batch,), 0, size) if member_mode == "random" else fixed
-        z = dynamics.ensemble_apply(params, dynamics.normalise_inputs(nrm, obs, jnp.clip(action, -1, 1)))
-        z = z[members, jnp.arange(batch)] + noise_std * jax.random.normal(k_noise, (batch, obs.shape[1]))
-        nxt = obs + dynamics.denormalise_delta(nrm, z)
-        return nxt, Transition(obs, action, reward_fn(obs, action, nxt), nxt, jnp.full((batch,), t == horizon - 1, jnp.float32))
-
-    _, traj = jax.lax.scan(step, s0, (jax.random.split(key_scan, horizon), jnp.arange(horizon)))
-    return jax.tree_util.tree_map(lambda x: jnp.swapaxes(x, 0, 1), traj)
-
-
 @pytest.mark.parametrize("mode", dynamics.MEMBER_MODES)
 @pytest.mark.parametrize("unroll", [1, 4])
 def test_draws_made_ahead_of_the_scan_are_the_stepwise_draws_to_the_bit(mode, unroll):
@@ -528,10 +507,13 @@ def test_draws_made_ahead_of_the_scan_are_the_stepwise_draws_to_the_bit(mode, un
     def noisy_policy(k_mat, obs, key):  # a Gaussian policy: its draw stays in the step
         return jnp.tanh(obs @ k_mat) + 0.3 * jax.random.normal(key, (obs.shape[0], ACT))
 
-    kw = dict(horizon=12, member_mode=mode, noise_std=jnp.float32(0.1))
-    ahead = jax.jit(functools.partial(dynamics.imagine, policy_fn=noisy_policy, reward_fn=_reward, unroll=unroll, **kw))
-    stepwise = jax.jit(functools.partial(_stepwise_imagine, policy_fn=noisy_policy, reward_fn=_reward, **kw))
-    got = ahead(params, NRM, policy_params=K_MAT, start_obs=s0, key=jax.random.PRNGKey(3))
-    want = stepwise(params, NRM, policy_params=K_MAT, s0=s0, key=jax.random.PRNGKey(3))
+    from benchmarks.floor import before_step  # the scan as it was, every draw inside its step
+
+    kw = dict(horizon=12, member_mode=mode, noise_std=jnp.float32(0.1), policy_fn=noisy_policy, reward_fn=_reward)
+    got = jax.jit(functools.partial(dynamics.imagine, unroll=unroll, **kw))(
+        params, NRM, policy_params=K_MAT, start_obs=s0, key=jax.random.PRNGKey(3))
+    with before_step():
+        want = jax.jit(functools.partial(dynamics.imagine, **kw))(params, NRM, policy_params=K_MAT, start_obs=s0,
+                                                                   key=jax.random.PRNGKey(3))
     for a, b in zip(got, want):
         np.testing.assert_array_equal(a, b)
