@@ -496,3 +496,24 @@ def test_sample_start_obs_draws_valid_states():
     assert s.shape == (256, OBS)
     rows = {tuple(np.round(r, 5)) for r in np.asarray(tr.obs)}
     assert all(tuple(np.round(r, 5)) in rows for r in np.asarray(s))
+
+
+@pytest.mark.parametrize("mode", dynamics.MEMBER_MODES)
+@pytest.mark.parametrize("unroll", [1, 4])
+def test_draws_made_ahead_of_the_scan_are_the_stepwise_draws_to_the_bit(mode, unroll):
+    params = _exact_linear_params([(A_TRUE, B_TRUE), (0.5 * A_TRUE, B_TRUE), (A_TRUE, 0.5 * B_TRUE)], NRM)
+    s0 = jax.random.normal(jax.random.PRNGKey(0), (8, OBS))
+
+    def noisy_policy(k_mat, obs, key):  # a Gaussian policy: its draw stays in the step
+        return jnp.tanh(obs @ k_mat) + 0.3 * jax.random.normal(key, (obs.shape[0], ACT))
+
+    from benchmarks.floor import before_step  # the scan as it was, every draw inside its step
+
+    kw = dict(horizon=12, member_mode=mode, noise_std=jnp.float32(0.1), policy_fn=noisy_policy, reward_fn=_reward)
+    got = jax.jit(functools.partial(dynamics.imagine, unroll=unroll, **kw))(
+        params, NRM, policy_params=K_MAT, start_obs=s0, key=jax.random.PRNGKey(3))
+    with before_step():
+        want = jax.jit(functools.partial(dynamics.imagine, **kw))(params, NRM, policy_params=K_MAT, start_obs=s0,
+                                                                   key=jax.random.PRNGKey(3))
+    for a, b in zip(got, want):
+        np.testing.assert_array_equal(a, b)
