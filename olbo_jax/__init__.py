@@ -7,7 +7,9 @@ natural-gradient step), ``augmented`` (the augmented policy of appendix E.1), ``
 (the registry of algorithm specs), ``phases`` (the run's state and the stage's phases), ``olbo`` (OLBO's
 joint phase, section 5), ``stage`` (the stage of section 5, composed from an algorithm's spec), ``sweep``
 (vmap and sharding), ``config`` (each field declared once: its help, range and presets' values), ``norms``
-(the model losses' names), ``train`` (the host loop), ``theory`` (sections 3-4 exactly on finite MDPs).
+(the model losses' names), ``train`` (the host loop), ``policy_io`` (a trained policy: load, evaluate,
+export), ``render`` (videos), ``gym`` (the tasks as Gymnasium envs), ``theory`` (sections 3-4 exactly on
+finite MDPs).
 
 The names below (and every module, by ``from olbo_jax import trpo`` etc.) are re-exported lazily, so ``import olbo_jax`` stays cheap (MJX loads on first use).
 """
@@ -35,6 +37,8 @@ _EXPORTS = {
     "register_algorithm": ("olbo_jax.algorithms", "register"),
     "TrainState": ("olbo_jax.stage", "TrainState"),
     "Sweep": ("olbo_jax.sweep", "Sweep"),
+    "load_policy": ("olbo_jax.policy_io", "load_policy"),
+    "Policy": ("olbo_jax.policy_io", "Policy"),
 }
 
 __all__ = sorted(_EXPORTS)

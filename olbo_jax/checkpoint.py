@@ -3,18 +3,21 @@
 Orbax writes each checkpoint into a temporary folder and renames it into place when complete, so a kill
 during a save leaves the previous checkpoints intact (we never hand-roll that). What is saved is the full
 sweep state: every parameter, optimiser state, normaliser, buffer, RNG key and stage counter, for all runs.
-A checkpoint is named by the number of stages completed.
+A checkpoint is named by the number of stages completed. :func:`restore_entries` reads a part of one (the
+policy alone, :mod:`olbo_jax.policy_io`) without the rest.
 """
 
 from __future__ import annotations
 
+import contextlib
 import sys
 from pathlib import Path
-from typing import Any
+from typing import Any, Callable, Sequence
 
 import jax
 import numpy as np
 import orbax.checkpoint as ocp
+from absl import logging as absl_logging
 
 PyTree = Any
 
@@ -61,20 +64,83 @@ class Checkpointer:
             abstract = jax.tree_util.tree_map(lambda x: np.zeros(x.shape, x.dtype), like)
         else:
             abstract = jax.tree_util.tree_map(ocp.utils.to_shape_dtype_struct, like)
-        for step in reversed(self.steps()):
-            try:
-                state = self._manager.restore(step, args=ocp.args.StandardRestore(abstract))
-            except Exception as err:  # orbax raises many types for damaged files
-                first = str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
-                print(
-                    f"olbo: checkpoint {step} in {self.directory} is damaged ({first[:200]}); trying an older one",
-                    file=sys.stderr,
-                )
-                continue
-            if self._host_copies:
-                state = jax.tree_util.tree_map(lambda x, l: jax.device_put(x, l.sharding), state, like)
-            return step, state
-        return None
+        restored = _newest_that_restores(
+            self.directory, self.steps(), lambda step: self._manager.restore(step, args=ocp.args.StandardRestore(abstract))
+        )
+        if restored is None:
+            return None
+        step, state = restored
+        if self._host_copies:
+            state = jax.tree_util.tree_map(lambda x, l: jax.device_put(x, l.sharding), state, like)
+        return step, state
 
     def close(self) -> None:
         self._manager.close()
+
+
+def _newest_that_restores(directory: Path, steps: Sequence[int], restore: Callable[[int], PyTree]):
+    """``(step, restore(step))`` for the newest of ``steps`` that restores, or ``None``. A damaged checkpoint
+    (a truncated or missing file) is reported on stderr and the next older one is tried."""
+    for step in sorted(steps, reverse=True):
+        try:
+            return step, restore(step)
+        except Exception as err:  # orbax raises many types for damaged files
+            first = str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
+            print(f"olbo: checkpoint {step} in {directory} is damaged ({first[:200]}); trying an older one",
+                  file=sys.stderr)
+    return None
+
+
+@contextlib.contextmanager
+def _absl_quiet():
+    """absl's (orbax's) log at errors only, for the block."""
+    before = absl_logging.get_verbosity()
+    absl_logging.set_verbosity(absl_logging.ERROR)
+    try:
+        yield
+    finally:
+        absl_logging.set_verbosity(before)
+
+
+def restore_entries(directory: Path, names: Sequence[str], *, step: int | None = None) -> tuple[int, dict[str, PyTree]]:
+    """``(stages_done, {name: entry})``: the top-level entries ``names`` of the saved state (``"policy"``,
+    ``"obs_norm"``...) in the newest intact checkpoint of ``directory``, or in checkpoint ``step``.
+
+    Orbax's partial restore reads those arrays alone (a paper-preset checkpoint's policy is a few thousand
+    of its millions of numbers: no buffer, no model) into host numpy arrays, as dicts and lists named as
+    saved. No sharding is asked for, so a checkpoint written on any device (a GPU's) restores on a CPU, and
+    no structure is needed beforehand: the checkpoint's metadata gives it. Nothing is written.
+
+    Raises ``FileNotFoundError`` when no checkpoint restores, or ``step`` is not one of them.
+    """
+    directory = Path(directory).absolute()
+    if not directory.is_dir():
+        raise FileNotFoundError(f"{directory} holds no checkpoints")
+    with _absl_quiet():  # a read-only manager warns, on stderr, that it is read-only and will not save
+        manager = ocp.CheckpointManager(
+            directory, item_handlers=ocp.PyTreeCheckpointHandler(),
+            options=ocp.CheckpointManagerOptions(read_only=True, save_interval_steps=0, create=False),
+        )
+    try:
+        steps = sorted(manager.all_steps())
+        if step is not None and step not in steps:
+            listed = ", ".join(map(str, steps)) or "none"
+            raise FileNotFoundError(f"{directory} has no checkpoint after {step} stages (checkpoints: {listed})")
+
+        def restore(s: int):
+            tree = manager.item_metadata(s).tree
+            missing = [n for n in names if n not in tree]
+            if missing:
+                raise KeyError(f"the saved state has no {', '.join(missing)}")
+            wanted = {n: tree[n] for n in names}
+            item = jax.tree_util.tree_map(lambda m: np.zeros(m.shape, m.dtype), wanted)
+            as_numpy = jax.tree_util.tree_map(lambda m: ocp.RestoreArgs(restore_type=np.ndarray), wanted)
+            return manager.restore(s, args=ocp.args.PyTreeRestore(item=item, restore_args=as_numpy, partial_restore=True))
+
+        restored = _newest_that_restores(directory, steps if step is None else [step], restore)
+        if restored is None:
+            raise FileNotFoundError(f"no checkpoint in {directory} restores" if step is None else
+                                    f"checkpoint {step} in {directory} does not restore")
+        return restored
+    finally:
+        manager.close()

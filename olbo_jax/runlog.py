@@ -12,12 +12,13 @@
 
 from __future__ import annotations
 
+import contextlib
 import json
 import math
 import os
 import tempfile
 from pathlib import Path
-from typing import Any, Iterable
+from typing import Any, Iterable, Iterator
 
 CONFIG_FILE = "config.json"
 METRICS_FILE = "metrics.jsonl"
@@ -60,6 +61,36 @@ def write_atomic(path: Path, payload: bytes) -> None:
             f.write(payload)
             f.flush()
             os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def check_new_file(path: Path, *, overwrite: bool = False) -> None:
+    """Raises :class:`RunDirError` unless ``path`` can take a new file: its folder exists and is writable,
+    and ``path`` is not there already (unless ``overwrite``). Writes nothing."""
+    path = Path(path)
+    if path.is_dir():
+        raise RunDirError(f"{path} is a folder")
+    if path.exists() and not overwrite:
+        raise RunDirError(f"{path} exists; pass --force to replace it")
+    folder = path.parent
+    if not folder.is_dir():
+        raise RunDirError(f"{path}: the folder {folder} does not exist")
+    if not os.access(folder, os.W_OK | os.X_OK):
+        raise RunDirError(f"{path}: the folder {folder} is not writable")
+
+
+@contextlib.contextmanager
+def atomic_path(path: Path) -> Iterator[Path]:
+    """A temporary path beside ``path`` with its suffix, for a writer that takes a file name: renamed onto
+    ``path`` when the block ends, removed if it raises. A reader sees the old file or the new one."""
+    path = Path(path)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.stem}.", suffix=path.suffix, dir=path.parent)
+    os.close(fd)
+    try:
+        yield Path(tmp)
         os.replace(tmp, path)
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
