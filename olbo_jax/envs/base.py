@@ -116,15 +116,27 @@ class MjxEnv(brax_base.Env):
         transition, so model-based training scores imagined transitions exactly as the env does.
         """
         a = jnp.clip(action, -1.0, 1.0)
-        ctrl = self._ctrl_lo + 0.5 * (a + 1.0) * (self._ctrl_hi - self._ctrl_lo)
-        physics_state, kin = self.engine.step(state.pipeline_state, ctrl)
+        physics_state, kin = self.engine.step(state.pipeline_state, self.ctrl(a))
+        return self.after_physics(state, a, physics_state, kin)
+
+    def ctrl(self, action: jax.Array) -> jax.Array:
+        """The actuators' controls ``lo + (a + 1) / 2 (hi - lo)`` of an action ``[..., action_size]`` in [-1, 1]."""
+        return self._ctrl_lo + 0.5 * (action + 1.0) * (self._ctrl_hi - self._ctrl_lo)
+
+    def after_physics(self, state: State, action: jax.Array, physics_state, kin: physics_lib.Kinematics) -> State:
+        """The rest of :meth:`step` once the engine has stepped ``state`` under ``action`` (clipped) to
+        ``physics_state`` observed as ``kin``: the observation, the reward, the counters.
+
+        Apart so that a loop that steps C MuJoCo itself (:class:`olbo_jax.envs.host.HostEnv`) observes and
+        rewards exactly as the task does.
+        """
         rng, ko = jax.random.split(state.info["rng"])
         obs = self._observe(kin, ko)
         steps = state.info["steps"] + 1
         done = (steps >= self.episode_length).astype(jnp.float32)
         info = {**state.info, "steps": steps, "rng": rng}
         return state.replace(
-            pipeline_state=physics_state, obs=obs, reward=self.reward(state.obs, a, obs), done=done, info=info
+            pipeline_state=physics_state, obs=obs, reward=self.reward(state.obs, action, obs), done=done, info=info
         )
 
     # --- task definition ----------------------------------------------------------------------------
