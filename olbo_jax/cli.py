@@ -173,7 +173,120 @@ def _build_parser() -> argparse.ArgumentParser:
     demo.add_argument("--seed", type=int, default=0)
     demo.add_argument("--physics", default="auto", metavar="{" + ",".join(envs.ENGINES) + "}",
                       help=_what("physics"))  # the formatter adds the default
+    _add_policy_commands(sub, envs.ENGINES)
     return parser
+
+
+def _select_options(parser: argparse.ArgumentParser, *, many: bool) -> None:
+    """``DIR``, ``--seed``, ``--run``, ``--stage``: which run's policy, at which checkpoint."""
+    which = "the runs of that seed (default: every run)" if many else "the run of that seed (needed where DIR holds several)"
+    parser.add_argument("dir", type=Path, metavar="DIR", help="a run folder of olbo train (or its multi-process parent)")
+    parser.add_argument("--seed", type=_integer, default=None, metavar="S", help=which)
+    parser.add_argument("--run", type=_integer, default=None, metavar="I",
+                        help="the run of that index in the sweep (metrics.jsonl's run): chooses among hyperparameters")
+    parser.add_argument("--stage", type=_integer, default=None, metavar="K",
+                        help="the checkpoint after K stages (default: the newest intact one)")
+
+
+def _add_policy_commands(sub, engines) -> None:
+    ev = sub.add_parser(
+        "eval", help="the return of a trained policy's mean action on fresh episodes, per run",
+        description="Evaluates the mean action (no exploration noise) of each chosen run's policy on fresh "
+        "episodes of its task at its episode length: episode i starts from env.reset(PRNGKey(episode_seed + i)), "
+        "as gymnasium's reset(seed=episode_seed + i) of olbo_jax.gym. Prints a table, or JSON lines with --json.",
+    )
+    _select_options(ev, many=True)
+    ev.add_argument("--episodes", type=_positive_int, default=None, metavar="N",
+                    help="episodes per run (default: the run's eval_episodes)")
+    ev.add_argument("--episode-seed", type=_integer, default=0, metavar="E", help="the first episode's seed (default: 0)")
+    ev.add_argument("--physics", default=None, metavar="{" + ",".join(engines) + "}",
+                    help="the engine (default: the run's, or C MuJoCo where that cannot run here)")
+    ev.add_argument("--json", action="store_true", help="one JSON object per run on stdout instead of the table")
+    video = sub.add_parser(
+        "render", help="a video (.mp4 or .gif) of a trained policy's mean action, rendered headless",
+        description="Steps the policy's task on C MuJoCo from the start state of episode --episode-seed and "
+        "renders each env step with MuJoCo's renderer (EGL, else OSMesa; MUJOCO_GL picks one). Needs the "
+        "render extra (pip install \"olbo_jax[render]\").",
+    )
+    _select_options(video, many=False)
+    video.add_argument("--output", required=True, type=Path, metavar="FILE", help="the video: .mp4 or .gif")
+    video.add_argument("--seconds", type=_number, default=10.0, metavar="T", help="simulated seconds (default: 10)")
+    video.add_argument("--episode-seed", type=_integer, default=0, metavar="E", help="the start state's seed (default: 0)")
+    video.add_argument("--width", type=_positive_int, default=480, metavar="W", help="pixels (default: 480)")
+    video.add_argument("--height", type=_positive_int, default=360, metavar="H", help="pixels (default: 360)")
+    video.add_argument("--force", action="store_true", help="replace --output if it exists")
+    export = sub.add_parser(
+        "export", help="a trained policy's weights and observation normaliser as plain numpy arrays (.npz)",
+        description="Writes the policy as arrays (obs_mean, obs_std, w0, b0, ..., log_std, num_layers; "
+        "docs/usage.md gives the numpy forward pass).",
+    )
+    _select_options(export, many=False)
+    export.add_argument("--output", required=True, type=Path, metavar="FILE", help="the .npz file")
+    export.add_argument("--force", action="store_true", help="replace --output if it exists")
+
+
+def _cmd_eval(args) -> int:
+    import json
+
+    import numpy as np
+
+    from olbo_jax import envs, policy_io
+
+    policies = policy_io.load_policies(args.dir, stage=args.stage, seed=args.seed, run=args.run)
+    try:
+        env_of = {}
+        rows = []
+        for p in policies:
+            key = (p.env, p.config.episode_length, policy_io.eval_physics(p.config, args.physics))
+            if key not in env_of:
+                env_of[key] = policy_io.make_env(p.config, args.physics)
+            returns = policy_io.evaluate(p, episodes=args.episodes, episode_seed=args.episode_seed, env=env_of[key])
+            rows.append({**p.run, "stage": p.stage, "env_steps": p.env_steps, "physics": key[2],
+                         "episodes": len(returns), "episode_seed": args.episode_seed,
+                         "eval_return": float(returns.mean()), "eval_return_std": float(returns.std()),
+                         "returns": [float(r) for r in returns]})
+    except envs.PhysicsUnavailable as err:
+        raise UsageError(f"olbo eval: {err}") from None
+    if args.json:
+        for row in rows:
+            print(json.dumps(row, sort_keys=True))
+        return 0
+    keys = policy_io.varied([p.run for p in policies])
+    head = ["run", *keys, "stage", "env_steps", "physics", "episodes", "return"]
+    table = [[str(r["run"]), *(str(r[k]) for k in keys), str(r["stage"]), f"{r['env_steps']:,}", r["physics"],
+              str(r["episodes"]), f"{r['eval_return']:.2f} +- {r['eval_return_std']:.2f}"] for r in rows]
+    widths = [max(len(x) for x in col) for col in zip(head, *table)]
+    for line in [head, *table]:
+        print("  ".join(x.rjust(w) for x, w in zip(line, widths)))
+    if len(rows) > 1:
+        means = np.array([r["eval_return"] for r in rows])
+        print(f"over the {len(rows)} runs: {means.mean():.2f} +- {means.std():.2f}")
+    return 0
+
+
+def _cmd_render(args) -> int:
+    from olbo_jax import policy_io, render
+
+    try:
+        render.check_output(args.output, overwrite=args.force)
+        if args.seconds <= 0:
+            raise UsageError(f"olbo render: --seconds must be positive, got {args.seconds}")
+        policy = policy_io.load_policy(args.dir, seed=args.seed, run=args.run, stage=args.stage)
+        path = render.render_policy(policy, args.output, seconds=args.seconds, seed=args.episode_seed,
+                                    width=args.width, height=args.height, overwrite=args.force)
+    except (render.RenderUnavailable, ValueError) as err:
+        raise UsageError(f"olbo render: {err}") from None
+    print(path)
+    return 0
+
+
+def _cmd_export(args) -> int:
+    from olbo_jax import policy_io, runlog
+
+    runlog.check_new_file(args.output, overwrite=args.force)
+    policy = policy_io.load_policy(args.dir, seed=args.seed, run=args.run, stage=args.stage)
+    print(policy_io.export_npz(policy, args.output, overwrite=args.force))
+    return 0
 
 
 def _cmd_rollout(args) -> int:
@@ -279,6 +392,8 @@ def main(argv: list[str] | None = None) -> int:
             return _cmd_train(args)
         if args.command == "plot":
             return _cmd_plot(args)
+        if args.command in ("eval", "render", "export"):
+            return {"eval": _cmd_eval, "render": _cmd_render, "export": _cmd_export}[args.command](args)
     except UsageError as err:
         print(str(err).splitlines()[0], file=sys.stderr)
         return EXIT_USAGE

@@ -67,6 +67,14 @@ def test_mb_trpo_trains_several_model_losses_in_one_run(tmp_path, algo):
     assert rows[0]["train_return"] == rows[1]["train_return"]  # one seed: the same first data
     assert rows[0]["model_train_loss"] != rows[1]["model_train_loss"]
     _pinned(f"smoke-swimmer-{algo}-l1-mse", algo, rows)
+    # each loss's policy loads on its own (olbo_jax.policy_io); the seed alone names both
+    from olbo_jax import policy_io
+    from olbo_jax.runlog import RunDirError
+
+    assert [p.run["model_loss"] for p in policy_io.load_policies(out, seed=0)] == ["l1", "mse"]
+    assert policy_io.load_policy(out, model_loss="mse").run["run"] == 1
+    with pytest.raises(RunDirError, match="2 runs .* match"):
+        policy_io.load_policy(out, seed=0)
 
 
 def test_model_based_budget_is_the_papers(smoke_run):
