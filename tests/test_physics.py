@@ -227,3 +227,22 @@ def test_a_run_whose_physics_explodes_stops_or_is_masked_like_a_nan(tmp_path, ca
     assert train.train(config, tmp_path / "mask", progress=False, on_nonfinite="mask") == train.EXIT_OK
     (row,) = [json.loads(l) for l in (tmp_path / "mask" / "metrics.jsonl").read_text().splitlines()]
     assert row["failed"] and row["physics_unstable"] > 0
+
+
+def test_the_gymnasium_env_flags_unstable_physics_as_the_engines_do():
+    """The Python loop of olbo_jax.gym (C MuJoCo's mj_step on one MjData) sees the failure the engines see:
+    ``info["physics_unstable"]``, the world restarted at rest, a finite observation, then sound steps."""
+    import gymnasium
+
+    import olbo_jax.gym  # noqa: F401  (registers the ids)
+
+    gym_env = gymnasium.make("olbo_jax/HalfCheetah-v0")
+    gym_env.reset(seed=0)
+    action = np.zeros(gym_env.action_space.shape, np.float32)
+    assert gym_env.step(action)[4]["physics_unstable"] is False
+    task = gym_env.unwrapped.task
+    task._data.qvel[0] = 1e30
+    obs, reward, *_, info = gym_env.step(action)
+    assert info["physics_unstable"] is True and np.isfinite(obs).all() and np.isfinite(reward)
+    np.testing.assert_allclose(task._data.qpos, task.env.mj_model.qpos0, atol=0.05)
+    assert gym_env.step(action)[4]["physics_unstable"] is False

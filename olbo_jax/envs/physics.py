@@ -67,7 +67,7 @@ class PhysicsUnavailable(ValueError):
 
 # MuJoCo's bound on a sane qpos, qvel or qacc entry (mjMAXVAL in mjmodel.h), and the warnings its checks raise
 MAX_VALUE = 1e10
-_UNSTABLE_WARNINGS = [int(w) for w in (mujoco.mjtWarning.mjWARN_BADQPOS, mujoco.mjtWarning.mjWARN_BADQVEL,
+UNSTABLE_WARNINGS = [int(w) for w in (mujoco.mjtWarning.mjWARN_BADQPOS, mujoco.mjtWarning.mjWARN_BADQVEL,
                                        mujoco.mjtWarning.mjWARN_BADQACC)]
 
 
@@ -423,7 +423,7 @@ class MujocoEngine(_FlatEngine):
             com_vel = com_velocities(b.bind("cvel"), b.bind("xipos"), b.bind("subtree_com"), self.bodies, self._roots)
             out = [np.array(b.bind(f), np.float32).reshape(x.shape) for f, x in
                    (("qpos", qpos), ("qvel", qvel), ("act", act), ("qacc_warmstart", warm), ("time", time))]
-            bad = (b.warning[:, _UNSTABLE_WARNINGS, 1] > 0).any(axis=1).astype(np.float32)
+            bad = (b.warning[:, UNSTABLE_WARNINGS, 1] > 0).any(axis=1).astype(np.float32)
         return (*out, com_vel.astype(np.float32), bad)
 
     def _flat(self, nstep, qpos, qvel, act, warm, time, ctrl):
