@@ -15,6 +15,7 @@ without ``resume``; ``resume`` without a run, or with a config that contradicts 
 from __future__ import annotations
 
 import dataclasses
+import functools
 import os
 import platform
 import signal
@@ -152,6 +153,20 @@ class _Progress:
             self._bar.stop()
 
 
+@functools.lru_cache(maxsize=8)
+def sweep_for(config: Config, process_index: int = 0, process_count: int = 1):
+    """The :class:`olbo_jax.sweep.Sweep` of ``config`` for this process, built once per process.
+
+    A Sweep's programs are pure functions of their arguments, so a process that trains an equal config
+    again (a notebook's second run, a resume, a test session) reuses its traced and compiled programs
+    instead of paying the first stage's tracing again (seconds on a CPU; the persistent compilation cache
+    keeps only XLA's part). The last 8 configs are kept.
+    """
+    from olbo_jax.sweep import Sweep
+
+    return Sweep(config, process_index=process_index, process_count=process_count)
+
+
 class _StopSignals:
     """SIGINT / SIGTERM: the first asks the loop to stop at the next stage boundary (after saving), the
     second exits at once (status 130). Whole metrics lines and orbax's atomic saves make that safe."""
@@ -213,7 +228,6 @@ def train(
     """
     clock = _HostTimes()
     from olbo_jax.checkpoint import Checkpointer
-    from olbo_jax.sweep import Sweep
 
     clock.mark("imports")
     if on_nonfinite not in ("stop", "mask"):
@@ -231,7 +245,7 @@ def train(
     prepare_run_dir(config, out, resume=resume)
     try:
         out.mkdir(parents=True, exist_ok=True)
-        sweep = Sweep(config, process_index=process_index, process_count=process_count)
+        sweep = sweep_for(config, process_index, process_count)
         clock.mark("sweep")
         if not resume:
             runlog.write_json_atomic(

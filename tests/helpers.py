@@ -17,12 +17,39 @@ def smoke_args(algo: str) -> tuple[str, ...]:
     return (*SMOKE, "--algo", algo, "--seeds", "0")
 
 
-def olbo(*args: str, env: dict | None = None, timeout: float = 600) -> subprocess.CompletedProcess:
-    """``python -m olbo_jax ARGS`` in a subprocess (sharing the test session's compilation cache)."""
+def olbo(*args: str, env: dict | None = None, timeout: float = 600, process: bool = False) -> subprocess.CompletedProcess:
+    """``olbo ARGS``: its exit status, stdout and stderr.
+
+    In this process (:func:`olbo_jax.cli.main`, which reuses the compiled programs of an equal config,
+    ``olbo_jax.train.sweep_for``) unless ``env`` is given or ``process`` asks for a real process: what a
+    user's shell sees (signals, environment variables such as ``XLA_FLAGS``, exit status from the shell).
+    An exception that escapes ``main`` is status 1 with its traceback on stderr, as in a process.
+    """
+    if env is None and not process:
+        return _in_process(args)
     full_env = {**os.environ, **(env or {})}
     return subprocess.run(
         [sys.executable, "-m", "olbo_jax", *args], capture_output=True, text=True, env=full_env, timeout=timeout
     )
+
+
+def _in_process(args) -> subprocess.CompletedProcess:
+    import contextlib
+    import io
+    import traceback
+
+    from olbo_jax import cli
+
+    out, err = io.StringIO(), io.StringIO()
+    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+        try:
+            status = cli.main(list(args))
+        except SystemExit as exc:  # argparse: --help, usage errors
+            status = exc.code if isinstance(exc.code, int) else (0 if exc.code is None else 1)
+        except Exception:
+            traceback.print_exc()
+            status = 1
+    return subprocess.CompletedProcess(["olbo", *args], status, out.getvalue(), err.getvalue())
 
 
 def metrics(run_dir: Path) -> list[dict]:

@@ -142,7 +142,7 @@ def test_bad_input_is_one_line_and_exit_2(tmp_path, capsys, args, message):
 
 def test_bad_input_exits_2_from_the_shell(tmp_path):
     out = tmp_path / "run"
-    proc = olbo("train", "--env", "ant", "--preset", "smoke", "--out", str(out))
+    proc = olbo("train", "--env", "ant", "--preset", "smoke", "--out", str(out), process=True)
     assert proc.returncode == 2, proc.stderr
     assert "unknown env 'ant'" in proc.stderr
     assert len(proc.stderr.strip().splitlines()) == 1 and "Traceback" not in proc.stderr
