@@ -10,7 +10,7 @@ import pytest
 from olbo_jax import config as cfg
 from olbo_jax.sweep import Sweep, devices_for
 
-from helpers import SMOKE, metrics, olbo, shared_sweep, without_times
+from helpers import SMOKE, _must_hold, metrics, olbo, shared_sweep, without_times
 
 
 def _train(algo="l1-mb-trpo", **overrides):
@@ -99,6 +99,9 @@ def test_four_host_devices_give_the_curves_of_one(tmp_path, smoke_run):
     assert [r["env_steps"] for r in mine] == [a["env_steps"] for a in alone]
     for key in _ROUNDING:
         assert mine[0][key] == pytest.approx(alone[0][key], rel=1e-4), key
+    # and every later row is what a correct run gives, as on another CPU (docs/usage.md, What agrees with what)
+    for got, want in zip(mine, alone):
+        _must_hold("sharded", {**got, "run": want["run"]}, want)
     others = [r for r in sharded if r["seed"] != 0 and r["stage"] == 0]
     assert all(abs(o["train_return"] - alone[0]["train_return"]) > 1e-3 for o in others)
 
