@@ -17,6 +17,10 @@ import pytest
 # one folder for every xdist worker and subprocess (entries are keyed by the program's hash: never stale)
 _CACHE_DIR = os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", os.path.join(tempfile.gettempdir(), "olbo-jax-test-cache"))
 jax.config.update("jax_compilation_cache_dir", _CACHE_DIR)
+# every program, not only those that took over a second to compile (JAX's default): the smoke phases
+# compile in well under a second each, and the other worker and the subprocesses need them too
+os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0")
+jax.config.update("jax_persistent_cache_min_compile_time_secs", float(os.environ["JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"]))
 
 from olbo_jax import envs
 
