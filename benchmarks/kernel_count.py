@@ -1,4 +1,4 @@
-"""Kernels a TRPO step launches: counted in the compiled program of a policy phase, no device time needed.
+"""Kernels a TRPO step launches: counted in the compiled program of a policy phase, no GPU needed.
 
     python -m benchmarks.kernel_count                                  # L1-MB-TRPO HalfCheetah, the paper's sizes
     python -m benchmarks.kernel_count --env swimmer --algo olbo        # OLBO's joint phase
