@@ -41,10 +41,11 @@ class Checkpointer:
         self.directory = Path(directory).absolute()
         self.asynchronous = asynchronous
         # With jax.distributed each process checkpoints its own runs into its own folder: orbax must treat
-        # this process as the only one (no cross-host barriers, this host writes the metadata).
-        me = jax.process_index()
+        # this process as the only one (no cross-host barriers, this host writes the metadata and the arrays).
+        if jax.process_count() > 1:
+            _orbax_sees_one_process()
         multiprocessing = ocp.options.MultiprocessingOptions(
-            primary_host=me, active_processes={me}, barrier_sync_key_prefix=f"olbo-process-{me}"
+            primary_host=0, active_processes={0}, barrier_sync_key_prefix=f"olbo-process-{jax.process_index()}"
         )
         # newer orbax refuses create=True together with active_processes: make the folder here
         Path(self.directory).mkdir(parents=True, exist_ok=True)
@@ -99,6 +100,25 @@ class Checkpointer:
         t0 = time.perf_counter()
         self._manager.close()
         return time.perf_counter() - t0
+
+
+def _orbax_sees_one_process() -> None:
+    """Makes orbax, in this process, see itself as process 0 of a job in which it is the only active one.
+
+    The runs of a multi-process sweep never interact (:func:`olbo_jax.sweep.process_runs`): each process
+    saves its own state into its own folder, so orbax's multi-host protocol (barriers, one primary host)
+    has nothing to coordinate. Its ``MultiprocessingOptions`` make a process other than 0 the primary host
+    of its folder, but orbax 0.11-0.12's numpy, scalar and string handlers write only where
+    ``multihost.process_index() == 0``: a process other than 0 wrote checkpoints whose metadata named
+    arrays it never wrote, which neither resumed nor loaded. Orbax reads the process index through that one
+    function, so answering 0 there (with ``active_processes={0}``, which skips every barrier) makes each
+    process write its whole checkpoint, as a single-process job does. Host arrays only: orbax's
+    ``jax.Array`` handler refuses process-local arrays in a multi-process job, which is why
+    :meth:`Checkpointer.save` hands it host copies.
+    """
+    from orbax.checkpoint._src.multihost import multihost
+
+    multihost.process_index = lambda: 0
 
 
 def _newest_that_restores(directory: Path, steps: Sequence[int], restore: Callable[[int], PyTree]):

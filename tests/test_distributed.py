@@ -8,6 +8,8 @@ import socket
 import subprocess
 import sys
 
+import jax
+import numpy as np
 import pytest
 
 from helpers import SMOKE, metrics, olbo, without_times
@@ -19,11 +21,11 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
-def test_two_processes_each_write_their_own_seeds(tmp_path, smoke_run):
-    out = tmp_path / "multi"
+def _two_processes(out, *args: str) -> list[str]:
+    """``olbo train`` of the smoke sweep over seeds 0 and 1 in two processes on loopback; their stderrs."""
     port = _free_port()
     common = ["train", *SMOKE, "--algo", "l1-mb-trpo", "--seeds", "0", "1", "--out", str(out),
-              "--num-processes", "2", "--coordinator", f"127.0.0.1:{port}"]
+              "--num-processes", "2", "--coordinator", f"127.0.0.1:{port}", *args]
     procs = [
         subprocess.Popen([sys.executable, "-m", "olbo_jax", *common, "--process-id", str(i)],
                          stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=dict(os.environ))
@@ -32,6 +34,15 @@ def test_two_processes_each_write_their_own_seeds(tmp_path, smoke_run):
     results = [p.communicate(timeout=600) for p in procs]
     for p, (_, err) in zip(procs, results):
         assert p.returncode == 0, err
+    return [err for _, err in results]
+
+
+def test_two_processes_each_write_their_own_seeds_and_each_resumes(tmp_path, smoke_run):
+    out = tmp_path / "multi"
+    _two_processes(out, "--stages", "1")
+    # every process resumes from its own checkpoint, process 1's as process 0's
+    for err in _two_processes(out, "--stages", "2", "--resume"):
+        assert "resuming after stage 1" in err, err
     for i in range(2):
         meta = json.loads((out / f"process-{i}" / "config.json").read_text())
         assert meta["process"] == {"index": i, "count": 2}
@@ -40,7 +51,7 @@ def test_two_processes_each_write_their_own_seeds(tmp_path, smoke_run):
     other = metrics(out / "process-1")
     assert [r["run"] for r in other] == [1, 1]  # its index in the whole sweep
     # process 0 trains seed 0 alone on its one device, as `--seeds 0` does in one process: the same
-    # program, so the same numbers (to rounding, at most)
+    # program, so the same numbers (to rounding, at most), through the stop and the resume
     mine = without_times(metrics(out / "process-0"))
     alone = without_times(metrics(smoke_run("l1-mb-trpo")))
     assert [r["run"] for r in mine] == [r["run"] for r in alone] == [0, 0]
@@ -49,12 +60,14 @@ def test_two_processes_each_write_their_own_seeds(tmp_path, smoke_run):
             if isinstance(value, float):
                 assert a[key] == pytest.approx(value, rel=1e-4, abs=1e-6), key
     assert mine[0]["train_return"] != other[0]["train_return"]
-    # the parent folder holds both processes' runs; process 0's policy loads from it (olbo_jax.policy_io).
-    # Process 1's checkpoints hold no arrays (docs/usage.md, known issue), so its policy does not load yet.
+    # the parent folder holds both processes' runs; each policy loads from it (olbo_jax.policy_io)
     from olbo_jax import policy_io
 
-    policy = policy_io.load_policy(out, seed=0)
-    assert (policy.stage, policy.folder.name) == (2, "process-0")
+    for seed in (0, 1):
+        policy = policy_io.load_policy(out, seed=seed)
+        assert (policy.stage, policy.folder.name) == (2, f"process-{seed}")
+        assert all(np.isfinite(leaf).all() and np.abs(leaf).sum() > 0
+                   for leaf in jax.tree_util.tree_leaves(policy.params))
 
 
 def test_distributed_options_are_validated(tmp_path):
