@@ -147,14 +147,14 @@ def _rounded(times: dict) -> dict:
 @contextlib.contextmanager
 def before_step():
     """The TRPO step as it was: imagination's keys and members drawn inside each step of its scan."""
-    from olbo_jax import dynamics
+    from olbo_jax.dynamics import imagination
 
-    kept = dynamics.imagine_scan
-    dynamics.imagine_scan = stepwise_imagine_scan
+    kept = imagination.imagine_scan
+    imagination.imagine_scan = stepwise_imagine_scan
     try:
         yield
     finally:
-        dynamics.imagine_scan = kept
+        imagination.imagine_scan = kept
 
 
 def stepwise_imagine_scan(next_state, policy_fn, policy_params, reward_fn, normaliser, start_obs, key, *, horizon,

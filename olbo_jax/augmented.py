@@ -53,6 +53,7 @@ import jax.numpy as jnp
 
 from olbo_jax import dynamics
 from olbo_jax import policy as pol
+from olbo_jax.dynamics import imagination
 from olbo_jax.rollout import Transition
 
 ACTION_BOUND = 1.0  # the model sees clip(a, -1, 1), as dynamics.imagine
@@ -291,7 +292,7 @@ def imagine(
         env clips an action: the reward and the next step see the bounded state, the transition's
         ``next_obs`` stays the sample (the action part of ``pi~``, whose density the TRPO step takes).
         0 (the default, the paper's) for none.
-      unroll: static, the scan's unroll factor (:func:`olbo_jax.dynamics.imagine_scan`).
+      unroll: static, the scan's unroll factor (:func:`olbo_jax.dynamics.imagination.imagine_scan`).
     Returns:
       ``(Transition [B, T, ...], member [B, T] int32)``; ``done`` is 1 at the last step (a time limit).
     """
@@ -302,7 +303,7 @@ def imagine(
         z = z + jnp.exp(log_std) * jax.random.normal(k_noise, z.shape, z.dtype)
         return obs + dynamics.denormalise_delta(model_normaliser, z)
 
-    return dynamics.imagine_scan(
+    return imagination.imagine_scan(
         next_state, pol.policy_fn, (params.policy, obs_norm), reward_fn, model_normaliser, start_obs, key,
         horizon=horizon, ensemble_size=ensemble_size, member_mode=member_mode, obs_bound=obs_bound,
         keep_sample=True, unroll=unroll,

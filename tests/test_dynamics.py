@@ -15,6 +15,7 @@ import numpy as np
 import pytest
 
 from olbo_jax import buffer, dynamics
+from olbo_jax.dynamics import fitting
 from olbo_jax.dynamics import DynamicsConfig, FitHParams, Normaliser
 from olbo_jax.rollout import Transition
 
@@ -289,7 +290,7 @@ def test_window_starts_matches_brute_force():
 
 def test_member_orders_are_distinct_permutations_of_the_eligible_slots():
     eligible = jnp.arange(50) % 3 != 0
-    orders = np.asarray(dynamics._member_orders(jax.random.PRNGKey(0), eligible, 3))
+    orders = np.asarray(fitting._member_orders(jax.random.PRNGKey(0), eligible, 3))
     n = int(eligible.sum())
     for row in orders:
         assert sorted(row[:n]) == list(np.nonzero(np.asarray(eligible))[0])

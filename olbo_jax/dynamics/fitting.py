@@ -1,0 +1,348 @@
+"""Fitting the ensemble to the replay buffer (E.4.2): training windows, the held-out slots, Adam steps.
+
+Data. A training sample is a window of ``H`` consecutive transitions of one episode (``H = 1``: one
+transition; :func:`window_starts`), scored by the H-step loss of section 4.1
+(:func:`olbo_jax.dynamics.model_loss`). Some slots are held out, never trained on, and give the held-out
+error before and after each fit (:func:`holdout_mask`).
+
+Optimiser (E.4.2). Adam with learning rate 1e-3, minibatches of 512 per member, 40 / min(n, 5) epochs at
+stage n. With a buffer of 5 stages' data (E.4.1) that is the same number of gradient steps every stage
+(see :func:`fit_steps`), so ``fit`` runs a ``lax.scan`` of a static length. The normaliser is set from the
+training slots at the first fit (:mod:`olbo_jax.dynamics.model`).
+
+Static vs traced. :class:`DynamicsConfig` holds everything that sets a shape or a loop count (it is hashable,
+pass it as a static argument); :class:`FitHParams` holds the numeric hyperparameters (leaves), so a sweep
+over the learning rate, or over the losses, is a ``vmap`` of one compiled program.
+
+Example::
+
+    config = DynamicsConfig(obs_size=18, action_size=6)
+    state = init(config, key)
+    steps = fit_steps(transitions_per_stage=150 * 200, batch_size=config.batch_size)   # 2344
+    fit_fn = jax.jit(make_fit(config, steps))
+    state, metrics = fit_fn(state, buf, key, FitHParams(learning_rate=1e-3))
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import math
+from typing import Callable
+
+import chex
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+from flax import struct
+
+from olbo_jax import buffer as buffer_lib
+from olbo_jax.dynamics.loss import error_norm, model_loss
+from olbo_jax.dynamics.model import (
+    Normaliser,
+    Params,
+    identity_normaliser,
+    init_params,
+    normaliser_from_data,
+    predict,
+)
+from olbo_jax.norms import NORMS
+from olbo_jax.rollout import Transition
+
+# ----------------------------------------------------------------------------------------------------------
+# Configuration and state
+# ----------------------------------------------------------------------------------------------------------
+
+
+@dataclasses.dataclass(frozen=True)
+class DynamicsConfig:
+    """Static settings of the model and its fitting (hashable: a ``jit`` static argument).
+
+    Attributes:
+      obs_size, action_size: state and action dimensions.
+      ensemble_size: ``E``, the number of members (1 = the paper's single model).
+      hidden: hidden layer widths (E.3: two layers of 500).
+      norm: the loss, one of ``"mse"``, ``"l2"``, ``"l1"`` (module docstring).
+      horizon_h: ``H`` of the H-step loss (1 = the one-step loss).
+      batch_size: minibatch per member per gradient step (E.4.2: 512).
+      holdout_every: slot ``i`` is held out (never trained on, used for the held-out error) when
+        ``(i // holdout_block) % holdout_every == 0``; 0 holds nothing out (metrics are then NaN).
+      holdout_block: consecutive slots held out together; the episode length holds out whole episodes.
+      update_normaliser_every_stage: recompute the normaliser at every fit, not only the first (E.4.2).
+      std_floor: lower bound on every normaliser std (a constant dimension would otherwise divide by 0).
+    """
+
+    obs_size: int
+    action_size: int
+    ensemble_size: int = 5
+    hidden: tuple[int, ...] = (500, 500)
+    norm: str = "mse"
+    horizon_h: int = 1
+    batch_size: int = 512
+    holdout_every: int = 10
+    holdout_block: int = 1
+    update_normaliser_every_stage: bool = False
+    std_floor: float = 1e-6
+
+    def __post_init__(self):
+        if self.norm not in NORMS:
+            raise ValueError(f"norm must be one of {NORMS}, got {self.norm!r}")
+        if min(self.obs_size, self.action_size, self.ensemble_size, self.horizon_h, self.batch_size) <= 0:
+            raise ValueError("sizes must be positive")
+        if any(h <= 0 for h in self.hidden):
+            raise ValueError(f"hidden sizes must be positive, got {self.hidden}")
+        if self.holdout_every == 1 or self.holdout_every < 0 or self.holdout_block <= 0:
+            raise ValueError("holdout_every must be 0 or >= 2 and holdout_block positive")
+        object.__setattr__(self, "hidden", tuple(int(h) for h in self.hidden))
+
+
+@struct.dataclass
+class FitHParams:
+    """Traced hyperparameters of :func:`fit` (vmappable leaves).
+
+    Attributes:
+      learning_rate: Adam's step size (E.4.2: 1e-3), scalar.
+      norm_index: ``None`` (the loss is ``DynamicsConfig.norm``) or an int32 scalar indexing :data:`NORMS`:
+        the loss then is a traced choice, so runs with different losses share one program (a sweep over
+        ``mse``, ``l2`` and ``l1`` in one vmap; :func:`error_norm`).
+    """
+
+    learning_rate: jax.Array | float = 1e-3
+    norm_index: jax.Array | None = None
+
+
+@struct.dataclass
+class DynamicsState:
+    """The model, its optimiser state and normaliser.
+
+    Attributes:
+      params: list of layers ``{"w": [E, in, out], "b": [E, out]}``.
+      opt_state: Adam's state (``optax.scale_by_adam``), kept across fits.
+      normaliser: the :class:`Normaliser` in use.
+      num_fits: int32 scalar, how many times :func:`fit` has run (0: the normaliser is not set yet).
+    """
+
+    params: Params
+    opt_state: optax.OptState
+    normaliser: Normaliser
+    num_fits: jax.Array
+
+
+def _optimizer() -> optax.GradientTransformation:
+    # Adam without its learning rate: fit scales the update by a traced lr (E.4.2: Adam, 1e-3).
+    return optax.scale_by_adam()
+
+
+def fit_steps(transitions_per_stage: int, batch_size: int, epochs_first_stage: float = 40.0) -> int:
+    """Gradient steps of one :func:`fit`, ``ceil(epochs_first_stage * D / batch_size)``.
+
+    E.4.2 trains ``40 / min(n, 5)`` epochs at stage ``n``, an epoch being one pass over the whole dataset.
+    With ``D`` transitions per stage and a buffer of 5 stages (E.4.1), the dataset at stage ``n`` holds
+    ``min(n, 5) D`` transitions, so every stage takes ``40 / min(n, 5) * min(n, 5) D / batch = 40 D / batch``
+    steps: a static count. (Steps are counted over the whole dataset as the paper does; the held-out slots
+    make each epoch over the training slots slightly shorter.)
+    """
+    if min(transitions_per_stage, batch_size) <= 0 or epochs_first_stage <= 0:
+        raise ValueError("fit_steps needs positive sizes")
+    return int(math.ceil(epochs_first_stage * transitions_per_stage / batch_size))
+
+
+def init(config: DynamicsConfig, key: jax.Array) -> DynamicsState:
+    """A fresh model: random members, Adam state, identity normaliser (set by the first :func:`fit`)."""
+    params = init_params(config, key)
+    return DynamicsState(
+        params=params,
+        opt_state=_optimizer().init(params),
+        normaliser=identity_normaliser(config.obs_size, config.action_size),
+        num_fits=jnp.zeros((), jnp.int32),
+    )
+
+
+# ----------------------------------------------------------------------------------------------------------
+# Training windows and the held-out slots
+# ----------------------------------------------------------------------------------------------------------
+
+
+def holdout_mask(config: DynamicsConfig, capacity: int) -> np.ndarray:
+    """``[capacity]`` bool (static, numpy): the slots kept out of training, for the held-out error."""
+    if config.holdout_every == 0:
+        return np.zeros((capacity,), bool)
+    return (np.arange(capacity) // config.holdout_block) % config.holdout_every == 0
+
+
+def window_starts(buf: buffer_lib.ReplayBuffer, config: DynamicsConfig) -> jax.Array:
+    """``[capacity]`` bool: slots that may start a training sample of ``H = config.horizon_h`` transitions.
+
+    Assumes episodes are stored contiguously in time order (``rollout.flatten`` then ``buffer.add``), each
+    ending with ``done = 1``. A window ``i, i+1, ..., i+H-1`` (slots modulo capacity) qualifies when all its
+    slots are valid training slots and none but the last ends an episode; the newest slot (``insert - 1``)
+    counts as an episode end too, since the slot after it is the oldest data.
+    """
+    capacity = buf.capacity
+    ok = buffer_lib.valid_mask(buf) & jnp.asarray(~holdout_mask(config, capacity))
+    slots = jnp.arange(capacity)
+    ends = (buf.data.done > 0) | (slots == (buf.insert - 1) % capacity)
+    starts = ok
+    for h in range(1, config.horizon_h):
+        starts = starts & jnp.roll(ok, -h) & ~jnp.roll(ends, -(h - 1))
+    return starts
+
+
+def _member_orders(key: jax.Array, eligible: jax.Array, ensemble_size: int) -> jax.Array:
+    """``[E, capacity]``: per member, a uniformly random order of the eligible slots, the rest after them.
+
+    Sorting i.i.d. uniform keys gives a uniform permutation; ineligible slots get key 2 and sort last.
+    """
+    u = jax.random.uniform(key, (ensemble_size, eligible.shape[0]))
+    return jnp.argsort(jnp.where(eligible[None], u, 2.0), axis=-1).astype(jnp.int32)
+
+
+def _gather_windows(data: Transition, start: jax.Array, horizon: int) -> Transition:
+    """``start [E, B]`` -> leaves ``[E, B, H, ...]`` of slots ``start + h`` (modulo capacity)."""
+    capacity = data.obs.shape[0]
+    idx = (start[..., None] + jnp.arange(horizon)) % capacity
+    return jax.tree_util.tree_map(lambda d: d[idx], data)
+
+
+# ----------------------------------------------------------------------------------------------------------
+# Adam steps and the fit
+# ----------------------------------------------------------------------------------------------------------
+
+
+ExtraLoss = Callable[[Params, Normaliser, Transition], jax.Array]
+
+
+def adam_step(
+    params: Params,
+    opt_state: optax.OptState,
+    normaliser: Normaliser,
+    data: Transition,
+    start: jax.Array,
+    learning_rate: jax.Array | float,
+    *,
+    horizon: int,
+    norm: str | jax.Array,
+    extra_loss: ExtraLoss | None = None,
+) -> tuple[Params, optax.OptState, jax.Array]:
+    """One Adam step of the ensemble's loss on the windows of ``data`` that start at ``start`` (E.4.2).
+
+    The one model step of every caller: :func:`fit`'s steps and OLBO's model-learning steps
+    (:mod:`olbo_jax.olbo`). The callers draw their windows differently, so the draw is theirs: ``fit`` walks
+    each member's shuffled order of the eligible slots (an epoch visits each once), OLBO draws uniformly with
+    replacement; both give ``start [E, B]`` of slots of :func:`window_starts`.
+
+    Args:
+      data: the buffer's transitions, leaves ``[capacity, ...]``; start: ``[E, B]`` int, slot of each
+        member's sample; learning_rate: traced scalar.
+      horizon: ``H`` (static); norm: ``"mse"``, ``"l2"``, ``"l1"`` or a traced index (:func:`error_norm`).
+      extra_loss: ``(params, normaliser, batch [E, B, H, ...]) -> scalar`` added to the summed member
+        losses (the D^G term of eq. (4.8)); ``None`` adds nothing.
+    Returns:
+      ``(params, opt_state, losses [E])``, the losses before the step.
+    """
+    batch = _gather_windows(data, start, horizon)
+
+    def objective(p):
+        losses = model_loss(p, normaliser, batch, norm)
+        total = losses.sum() if extra_loss is None else losses.sum() + extra_loss(p, normaliser, batch)
+        return total, losses
+
+    grads, losses = jax.grad(objective, has_aux=True)(params)
+    updates, opt_state = _optimizer().update(grads, opt_state, params)
+    params = jax.tree_util.tree_map(lambda p, u: p - learning_rate * u, params, updates)
+    return params, opt_state, losses
+
+
+def _holdout_error(params: Params, normaliser: Normaliser, buf, config: DynamicsConfig, norm) -> jax.Array:
+    """``[E]`` one-step loss (``norm``) over the valid held-out slots; NaN when there are none."""
+    idx = np.nonzero(holdout_mask(config, buf.capacity))[0]
+    if idx.size == 0:
+        return jnp.full((config.ensemble_size,), jnp.nan)
+    data = jax.tree_util.tree_map(lambda d: d[idx], buf.data)
+    w = (jnp.asarray(idx) < buf.count).astype(jnp.float32)
+    pred = predict(params, normaliser, data.obs, data.action)  # [E, n, obs]
+    per = error_norm((pred - data.next_obs) / normaliser.delta_std, norm)  # [E, n]
+    n = w.sum()
+    return jnp.where(n > 0, (per * w).sum(-1) / jnp.maximum(n, 1.0), jnp.nan)
+
+
+def fit(
+    state: DynamicsState,
+    buf: buffer_lib.ReplayBuffer,
+    key: jax.Array,
+    hparams: FitHParams,
+    *,
+    config: DynamicsConfig,
+    num_steps: int,
+    extra_loss: ExtraLoss | None = None,
+) -> tuple[DynamicsState, dict[str, jax.Array]]:
+    """``num_steps`` Adam steps on the ensemble over the buffer's training slots (E.4.2).
+
+    Pure and jittable (``config``, ``num_steps`` static; or use :func:`make_fit`); ``hparams`` is traced.
+
+    Normaliser: set from the training slots at the first fit (or every fit with
+    ``config.update_normaliser_every_stage``), before any step.
+    Sampling: each member draws its own uniformly random order of the eligible start slots
+    (:func:`window_starts`) and walks through it ``batch_size`` at a time, wrapping around, so every epoch
+    visits each slot once. The order is drawn once per fit and reused by its epochs ("shuffle once";
+    a fresh sort per epoch would cost a sort of the whole buffer per step under ``vmap``).
+    Held-out error: the one-step loss on the held-out slots (:func:`holdout_mask`), before and after.
+
+    Args:
+      buf: a :class:`~olbo_jax.buffer.ReplayBuffer` of :class:`Transition` (leaves ``[capacity, ...]``).
+      num_steps: gradient steps (:func:`fit_steps`).
+      extra_loss: ``(params, normaliser, batch [E, B, H, ...]) -> scalar`` added to the objective (e.g. the
+        discrepancy term of eq. (4.8), :func:`olbo_jax.discrepancy.dg_loss`); ``None`` adds nothing.
+    Returns:
+      ``(state, metrics)``; metrics: ``train_loss`` ``[E]`` (mean over the last tenth of the steps),
+      ``train_loss_mean``, ``holdout_loss`` ``[E]``, ``holdout_loss_mean``, ``holdout_loss_before`` ``[E]``
+      (with the params before this fit), ``holdout_loss_before_mean``, ``num_train_starts``.
+    """
+    if num_steps <= 0:
+        raise ValueError(f"num_steps must be positive, got {num_steps}")
+    chex.assert_shape(buf.data.obs, (buf.capacity, config.obs_size))
+    chex.assert_shape(buf.data.action, (buf.capacity, config.action_size))
+    chex.assert_shape(buf.data.next_obs, (buf.capacity, config.obs_size))
+    recompute = (state.num_fits == 0) | config.update_normaliser_every_stage
+    train_slots = buffer_lib.valid_mask(buf) & jnp.asarray(~holdout_mask(config, buf.capacity))
+    fresh = normaliser_from_data(buf.data, train_slots, config.std_floor)
+    normaliser = jax.tree_util.tree_map(lambda a, b: jnp.where(recompute, a, b), fresh, state.normaliser)
+
+    eligible = window_starts(buf, config)
+    num_eligible = jnp.maximum(eligible.sum(), 1)
+    orders = _member_orders(key, eligible, config.ensemble_size)  # [E, capacity]
+    norm = config.norm if hparams.norm_index is None else hparams.norm_index
+    before = _holdout_error(state.params, normaliser, buf, config, norm)
+
+    def step(carry, k):
+        params, opt_state = carry
+        pos = (k * config.batch_size + jnp.arange(config.batch_size)) % num_eligible
+        start = jnp.take_along_axis(orders, jnp.broadcast_to(pos, (config.ensemble_size, pos.shape[0])), 1)
+        params, opt_state, losses = adam_step(
+            params, opt_state, normaliser, buf.data, start, hparams.learning_rate,
+            horizon=config.horizon_h, norm=norm, extra_loss=extra_loss,
+        )
+        return (params, opt_state), losses
+
+    (params, opt_state), losses = jax.lax.scan(
+        step, (state.params, state.opt_state), jnp.arange(num_steps, dtype=jnp.int32)
+    )
+    after = _holdout_error(params, normaliser, buf, config, norm)
+    train_loss = losses[-max(1, num_steps // 10) :].mean(0)
+    metrics = {
+        "train_loss": train_loss,
+        "train_loss_mean": train_loss.mean(),
+        "holdout_loss": after,
+        "holdout_loss_mean": after.mean(),
+        "holdout_loss_before": before,
+        "holdout_loss_before_mean": before.mean(),
+        "num_train_starts": eligible.sum(),
+    }
+    new_state = DynamicsState(params, opt_state, normaliser, state.num_fits + 1)
+    return new_state, metrics
+
+
+def make_fit(config: DynamicsConfig, num_steps: int):
+    """``fit(state, buffer, key, hparams) -> (state, metrics)`` with the static sizes bound (jit it)."""
+    return functools.partial(fit, config=config, num_steps=int(num_steps))

@@ -1,0 +1,185 @@
+"""Imagined rollouts through the model: the scan that every imagined batch runs.
+
+Algorithm 1 maximises the imaginary value ``V^{pi, M_hat}``, the return of the policy in the learned model;
+its estimates come from trajectories of the policy in the model, whose rewards are the env's closed form
+``r(s, a, s')`` of the model's states. :func:`imagine_scan` is the one scan of such trajectories, given how
+the model takes a step: :func:`imagine` steps the ensemble's mean (section 5's policy phase, as ME-TRPO
+does), optionally with a fixed Gaussian noise, and :func:`olbo_jax.augmented.imagine` steps ``pi~``'s own
+model samples (appendix E.1, eqs. (E.1), (E.2)).
+
+Members. At every step each trajectory takes the prediction of one ensemble member: a fresh uniform draw
+per trajectory per step (``member_mode="random"``, as ME-TRPO) or one draw per trajectory kept for the
+whole horizon (``"fixed"``).
+
+Example::
+
+    start = sample_start_obs(buf, key, 4000)
+    traj = imagine(state.params, state.normaliser, policy_fn, policy_params, env.reward, start, key,
+                   horizon=200)                                        # Transition, leaves [B, T, ...]
+"""
+
+from __future__ import annotations
+
+from typing import Callable
+
+import chex
+import jax
+import jax.numpy as jnp
+
+from olbo_jax import buffer as buffer_lib
+from olbo_jax.dynamics.model import (
+    Normaliser,
+    Params,
+    PyTree,
+    _is_static_zero,
+    bound_obs,
+    denormalise_delta,
+    ensemble_apply,
+    normalise_inputs,
+)
+from olbo_jax.rollout import Transition
+
+# policy_fn(policy_params, obs [B, obs_dim], key) -> action [B, act_dim]
+PolicyFn = Callable[[PyTree, jax.Array, jax.Array], jax.Array]
+# reward_fn(obs [..., obs_dim], action [..., act_dim], next_obs [..., obs_dim]) -> reward [...]
+RewardFn = Callable[[jax.Array, jax.Array, jax.Array], jax.Array]
+
+MEMBER_MODES = ("random", "fixed")
+
+
+def sample_start_obs(buf: buffer_lib.ReplayBuffer, key: jax.Array, batch_size: int) -> jax.Array:
+    """``[batch_size, obs_dim]`` start states, uniform with replacement over the buffer's valid slots."""
+    return buffer_lib.sample(buf, key, batch_size).obs
+
+
+def imagine(
+    params: Params,
+    normaliser: Normaliser,
+    policy_fn: PolicyFn,
+    policy_params: PyTree,
+    reward_fn: RewardFn,
+    start_obs: jax.Array,
+    key: jax.Array,
+    *,
+    horizon: int,
+    member_mode: str = "random",
+    noise_std: jax.Array | float = 0.0,
+    action_bound: float | None = 1.0,
+    obs_bound: jax.Array | float = 0.0,
+    unroll: int = 1,
+) -> Transition:
+    """A batch of imagined trajectories through the ensemble, all ``horizon`` steps in one ``lax.scan``.
+
+    At every step all ``E`` members are evaluated on the whole batch (one fused forward) and each
+    trajectory takes the prediction of its member: a fresh uniform draw per trajectory per step
+    (``member_mode="random"``, as ME-TRPO does) or one draw per trajectory kept for the whole horizon
+    (``"fixed"``). With ``noise_std > 0`` the model is stochastic,
+    ``s' = s + denormalise(z_hat + noise_std * eps)``, ``eps ~ N(0, I)``: the noise is in normalised-delta
+    space, i.e. ``noise_std * delta_std`` per state dimension (the density is :func:`log_prob`).
+
+    Args:
+      params: leaves ``[E, ...]``; normaliser: the model's :class:`Normaliser`.
+      policy_fn: ``(policy_params, obs [B, obs_dim], key) -> action [B, act_dim]``.
+      reward_fn: ``(obs, action, next_obs) -> reward``, batched over leading axes (e.g. ``env.reward``).
+      start_obs: ``[B, obs_dim]``, e.g. from :func:`sample_start_obs`.
+      horizon, member_mode, action_bound: static. ``noise_std``: traced scalar.
+      action_bound: the model sees ``clip(action, -bound, bound)`` (the project's envs act in [-1, 1]);
+        ``None`` feeds the action unclipped. The returned ``action`` is the policy's, unclipped.
+      obs_bound: each next state is :func:`bound_obs`'d (before the reward and the next step); traced
+        scalar, 0 (the default, the paper's) for none.
+      unroll: static, the scan's unroll factor (:func:`imagine_scan`).
+    Returns:
+      :class:`Transition` with leaves ``[B, T, ...]``; ``done`` is 1 at the last step (a time limit).
+    """
+    ensemble_size = jax.tree_util.tree_leaves(params)[0].shape[0]
+
+    def next_state(obs, action, members, k_noise):
+        model_action = action if action_bound is None else jnp.clip(action, -action_bound, action_bound)
+        z = ensemble_apply(params, normalise_inputs(normaliser, obs, model_action))  # [E, B, obs]
+        z = z[members, jnp.arange(obs.shape[0])]  # [B, obs], each trajectory's member
+        if not _is_static_zero(noise_std):  # a deterministic model skips the draw
+            z = z + noise_std * jax.random.normal(k_noise, z.shape, z.dtype)
+        return obs + denormalise_delta(normaliser, z)
+
+    traj, _ = imagine_scan(
+        next_state, policy_fn, policy_params, reward_fn, normaliser, start_obs, key, horizon=horizon,
+        ensemble_size=ensemble_size, member_mode=member_mode, obs_bound=obs_bound, keep_sample=False, unroll=unroll,
+    )
+    return traj
+
+
+# next_state(obs [B, obs_dim], action [B, act_dim], member [B] int, key) -> the model's next state [B, obs_dim]
+NextStateFn = Callable[[jax.Array, jax.Array, jax.Array, jax.Array], jax.Array]
+
+
+def imagine_scan(
+    next_state: NextStateFn,
+    policy_fn: PolicyFn,
+    policy_params: PyTree,
+    reward_fn: RewardFn,
+    normaliser: Normaliser,
+    start_obs: jax.Array,
+    key: jax.Array,
+    *,
+    horizon: int,
+    ensemble_size: int,
+    member_mode: str,
+    obs_bound: jax.Array | float,
+    keep_sample: bool,
+    unroll: int = 1,
+) -> tuple[Transition, jax.Array]:
+    """The imagined-rollout scan of every caller: :func:`imagine` (the ensemble's mean, or a fixed noise)
+    and :func:`olbo_jax.augmented.imagine` (``pi~``'s own samples, appendix E.1).
+
+    Each of the ``horizon`` steps of one ``lax.scan`` splits its key into (policy, member, noise), draws
+    ``a = policy_fn(policy_params, s, k_pi)``, a member per trajectory (a fresh uniform draw per step,
+    ``"random"``, or one per trajectory for the whole horizon, ``"fixed"``), the model's next state
+    ``next_state(s, a, member, k_noise)``, then bounds it (:func:`bound_obs`, ``obs_bound`` 0: none): the
+    reward ``reward_fn(s, a, s')`` and the next step see the bounded state. The transition's ``next_obs``
+    is the bounded state, or with ``keep_sample`` the model's sample itself (the action part of ``pi~``,
+    whose density the joint TRPO step takes).
+
+    The keys of every step and its members are drawn before the scan, all ``horizon`` steps at once
+    (:func:`_step_draws`): the same numbers as drawing them step by step, with no random-number kernels
+    in the loop body but the policy's and the model noise's own draws. ``unroll`` (static) is the scan's
+    unroll factor: fewer loop trips (on a GPU each returns its predicate to the host), a larger body.
+
+    Returns:
+      ``(Transition [B, T, ...], member [B, T] int32)``; ``done`` is 1 at the last step (a time limit).
+    """
+    if member_mode not in MEMBER_MODES:
+        raise ValueError(f"member_mode must be one of {MEMBER_MODES}, got {member_mode!r}")
+    if horizon <= 0:
+        raise ValueError(f"horizon must be positive, got {horizon}")
+    chex.assert_rank(start_obs, 2)
+    batch = start_obs.shape[0]
+    key_member, key_scan = jax.random.split(key)
+    fixed_members = jax.random.randint(key_member, (batch,), 0, ensemble_size)
+
+    def step(obs, xs):
+        k_pi, k_noise, members, t = xs
+        action = policy_fn(policy_params, obs, k_pi)
+        sample = next_state(obs, action, members, k_noise)
+        bounded = bound_obs(normaliser, sample, obs_bound)
+        reward = reward_fn(obs, action, bounded)
+        done = jnp.full((batch,), t == horizon - 1, jnp.float32)
+        return bounded, (Transition(obs, action, reward, sample if keep_sample else bounded, done), members)
+
+    xs = (*_step_draws(key_scan, horizon, batch, ensemble_size, member_mode, fixed_members), jnp.arange(horizon))
+    _, (traj, members) = jax.lax.scan(step, start_obs, xs, unroll=unroll)
+    swap = lambda x: jnp.swapaxes(x, 0, 1)  # noqa: E731  [T, B] -> [B, T]
+    return jax.tree_util.tree_map(swap, traj), swap(members).astype(jnp.int32)
+
+
+def _step_draws(key, horizon: int, batch: int, ensemble_size: int, member_mode: str, fixed_members):
+    """``(k_pi [T], k_noise [T], members [T, B])`` of :func:`imagine_scan`'s steps: step ``t`` splits the
+    ``t``-th of ``horizon`` keys into (policy, member, noise) and, ``"random"``, draws its members from the
+    second. Threefry is integer arithmetic, so a ``vmap`` over the steps draws the same bits as each step
+    drawing its own."""
+
+    def draws(k):
+        k_pi, k_member, k_noise = jax.random.split(k, 3)
+        members = jax.random.randint(k_member, (batch,), 0, ensemble_size) if member_mode == "random" else fixed_members
+        return k_pi, k_noise, members
+
+    return jax.vmap(draws)(jax.random.split(key, horizon))
