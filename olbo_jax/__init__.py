@@ -6,8 +6,8 @@ noise), ``buffer`` (FIFO replay), ``dynamics`` (the ensemble, the losses of sect
 natural-gradient step), ``augmented`` (the augmented policy of appendix E.1), ``mf_trpo``, ``algorithms``
 (the registry of algorithm specs), ``phases`` (the run's state and the stage's phases), ``olbo`` (OLBO's
 joint phase, section 5), ``stage`` (the stage of section 5, composed from an algorithm's spec), ``sweep``
-(vmap and sharding), ``config`` (each field declared once: its help, range and presets' values), ``norms``
-(the model losses' names), ``train`` (the host loop), ``policy_io`` (a trained policy: load, evaluate,
+(vmap and sharding), ``config`` (each field declared once: its help, range and presets' values), ``train``
+(the host loop), ``policy_io`` (a trained policy: load, evaluate,
 export), ``render`` (videos), ``gym`` (the tasks as Gymnasium envs), ``theory`` (sections 3-4 exactly on
 finite MDPs).
 

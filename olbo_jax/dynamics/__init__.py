@@ -4,7 +4,8 @@ One module per concept:
 
 * :mod:`~olbo_jax.dynamics.model`: the ensemble network (E.3), its normaliser (E.4.2) and its Gaussian
   density;
-* :mod:`~olbo_jax.dynamics.loss`: the prediction losses of section 4.1;
+* :mod:`~olbo_jax.dynamics.loss`: the prediction losses of section 4.1, the table of norms
+  (:data:`~olbo_jax.dynamics.loss.ERROR_NORMS`) that is the only place a loss is declared;
 * :mod:`~olbo_jax.dynamics.fitting`: fitting the ensemble to the buffer's windows, with the held-out slots
   (E.4.2);
 * :mod:`~olbo_jax.dynamics.imagination`: imagined rollouts, the scan that :mod:`olbo_jax.augmented` runs too.
@@ -34,7 +35,7 @@ from olbo_jax.dynamics.imagination import (
     imagine_scan,
     sample_start_obs,
 )
-from olbo_jax.dynamics.loss import NORMS, error_norm, model_loss
+from olbo_jax.dynamics.loss import ERROR_NORMS, NORMS, error_norm, model_loss
 from olbo_jax.dynamics.model import (
     MEMBER_TILE,
     Normaliser,
@@ -56,7 +57,7 @@ from olbo_jax.dynamics.model import (
 from olbo_jax.rollout import Transition  # the data every function here takes
 
 __all__ = [
-    "DynamicsConfig", "DynamicsState", "ExtraLoss", "FitHParams", "MEMBER_MODES", "MEMBER_TILE",
+    "DynamicsConfig", "DynamicsState", "ERROR_NORMS", "ExtraLoss", "FitHParams", "MEMBER_MODES", "MEMBER_TILE",
     "NORMS", "NextStateFn", "Normaliser", "Params", "PolicyFn", "PyTree", "RewardFn", "Transition", "adam_step",
     "bound_obs", "denormalise_delta", "ensemble_apply", "error_norm", "fit", "fit_steps", "gaussian_log_prob",
     "holdout_mask", "identity_normaliser", "imagine", "imagine_scan", "init", "init_params", "log_prob",

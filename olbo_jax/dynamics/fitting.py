@@ -38,7 +38,7 @@ import optax
 from flax import struct
 
 from olbo_jax import buffer as buffer_lib
-from olbo_jax.dynamics.loss import error_norm, model_loss
+from olbo_jax.dynamics.loss import NORMS, error_norm, model_loss
 from olbo_jax.dynamics.model import (
     Normaliser,
     Params,
@@ -47,7 +47,6 @@ from olbo_jax.dynamics.model import (
     normaliser_from_data,
     predict,
 )
-from olbo_jax.norms import NORMS
 from olbo_jax.rollout import Transition
 
 # ----------------------------------------------------------------------------------------------------------
