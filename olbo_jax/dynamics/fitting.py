@@ -281,11 +281,11 @@ def fit(
     Pure and jittable (``config``, ``num_steps`` static; or use :func:`make_fit`); ``hparams`` is traced.
 
     Normaliser: set from the training slots at the first fit (or every fit with
-    ``config.update_normaliser_every_stage``), before any step.
+    ``config.update_normaliser_every_stage``), before any step (:func:`_fit_normaliser`).
     Sampling: each member draws its own uniformly random order of the eligible start slots
     (:func:`window_starts`) and walks through it ``batch_size`` at a time, wrapping around, so every epoch
-    visits each slot once. The order is drawn once per fit and reused by its epochs ("shuffle once";
-    a fresh sort per epoch would cost a sort of the whole buffer per step under ``vmap``).
+    visits each slot once (:func:`_train`). The order is drawn once per fit and reused by its epochs
+    ("shuffle once"; a fresh sort per epoch would cost a sort of the whole buffer per step under ``vmap``).
     Held-out error: the one-step loss on the held-out slots (:func:`holdout_mask`), before and after.
 
     Args:
@@ -303,33 +303,69 @@ def fit(
     chex.assert_shape(buf.data.obs, (buf.capacity, config.obs_size))
     chex.assert_shape(buf.data.action, (buf.capacity, config.action_size))
     chex.assert_shape(buf.data.next_obs, (buf.capacity, config.obs_size))
-    recompute = (state.num_fits == 0) | config.update_normaliser_every_stage
-    train_slots = buffer_lib.valid_mask(buf) & jnp.asarray(~holdout_mask(config, buf.capacity))
-    fresh = normaliser_from_data(buf.data, train_slots, config.std_floor)
-    normaliser = jax.tree_util.tree_map(lambda a, b: jnp.where(recompute, a, b), fresh, state.normaliser)
-
+    normaliser = _fit_normaliser(state, buf, config)
     eligible = window_starts(buf, config)
     num_eligible = jnp.maximum(eligible.sum(), 1)
     orders = _member_orders(key, eligible, config.ensemble_size)  # [E, capacity]
     norm = config.norm if hparams.norm_index is None else hparams.norm_index
     before = _holdout_error(state.params, normaliser, buf, config, norm)
+    params, opt_state, losses = _train(
+        state.params, state.opt_state, normaliser, buf.data, orders, num_eligible, hparams.learning_rate,
+        config=config, num_steps=num_steps, norm=norm, extra_loss=extra_loss,
+    )
+    after = _holdout_error(params, normaliser, buf, config, norm)
+    metrics = _fit_metrics(losses, before, after, eligible)
+    return DynamicsState(params, opt_state, normaliser, state.num_fits + 1), metrics
+
+
+def _fit_normaliser(state: DynamicsState, buf: buffer_lib.ReplayBuffer, config: DynamicsConfig) -> Normaliser:
+    """The normaliser of this fit: the training slots' statistics at the first fit (or at every fit with
+    ``config.update_normaliser_every_stage``), else the state's (E.4.2)."""
+    recompute = (state.num_fits == 0) | config.update_normaliser_every_stage
+    train_slots = buffer_lib.valid_mask(buf) & jnp.asarray(~holdout_mask(config, buf.capacity))
+    fresh = normaliser_from_data(buf.data, train_slots, config.std_floor)
+    return jax.tree_util.tree_map(lambda a, b: jnp.where(recompute, a, b), fresh, state.normaliser)
+
+
+def _train(
+    params: Params,
+    opt_state: optax.OptState,
+    normaliser: Normaliser,
+    data: Transition,
+    orders: jax.Array,
+    num_eligible: jax.Array,
+    learning_rate: jax.Array | float,
+    *,
+    config: DynamicsConfig,
+    num_steps: int,
+    norm: str | jax.Array,
+    extra_loss: ExtraLoss | None,
+) -> tuple[Params, optax.OptState, jax.Array]:
+    """:func:`fit`'s ``num_steps`` :func:`adam_step`'s in one ``lax.scan``: step ``k`` takes each member's
+    next ``batch_size`` slots of its order ``orders [E, capacity]``, wrapping around after its first
+    ``num_eligible`` (the eligible slots). Returns ``(params, opt_state, losses [num_steps, E])``."""
 
     def step(carry, k):
         params, opt_state = carry
         pos = (k * config.batch_size + jnp.arange(config.batch_size)) % num_eligible
         start = jnp.take_along_axis(orders, jnp.broadcast_to(pos, (config.ensemble_size, pos.shape[0])), 1)
         params, opt_state, losses = adam_step(
-            params, opt_state, normaliser, buf.data, start, hparams.learning_rate,
+            params, opt_state, normaliser, data, start, learning_rate,
             horizon=config.horizon_h, norm=norm, extra_loss=extra_loss,
         )
         return (params, opt_state), losses
 
-    (params, opt_state), losses = jax.lax.scan(
-        step, (state.params, state.opt_state), jnp.arange(num_steps, dtype=jnp.int32)
-    )
-    after = _holdout_error(params, normaliser, buf, config, norm)
-    train_loss = losses[-max(1, num_steps // 10) :].mean(0)
-    metrics = {
+    (params, opt_state), losses = jax.lax.scan(step, (params, opt_state), jnp.arange(num_steps, dtype=jnp.int32))
+    return params, opt_state, losses
+
+
+def _fit_metrics(
+    losses: jax.Array, before: jax.Array, after: jax.Array, eligible: jax.Array
+) -> dict[str, jax.Array]:
+    """:func:`fit`'s metrics from its step losses ``[num_steps, E]``, held-out errors ``[E]`` and eligible start
+    slots ``[capacity]`` bool."""
+    train_loss = losses[-max(1, losses.shape[0] // 10) :].mean(0)
+    return {
         "train_loss": train_loss,
         "train_loss_mean": train_loss.mean(),
         "holdout_loss": after,
@@ -338,8 +374,6 @@ def fit(
         "holdout_loss_before_mean": before.mean(),
         "num_train_starts": eligible.sum(),
     }
-    new_state = DynamicsState(params, opt_state, normaliser, state.num_fits + 1)
-    return new_state, metrics
 
 
 def make_fit(config: DynamicsConfig, num_steps: int):
