@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 
 from olbo_jax import buffer, dynamics
-from olbo_jax.dynamics import fitting
+from olbo_jax.dynamics import fitting, imagination
 from olbo_jax.dynamics import DynamicsConfig, FitHParams, Normaliser
 from olbo_jax.rollout import Transition
 
@@ -508,12 +508,13 @@ def test_draws_made_ahead_of_the_scan_are_the_stepwise_draws_to_the_bit(mode, un
     def noisy_policy(k_mat, obs, key):  # a Gaussian policy: its draw stays in the step
         return jnp.tanh(obs @ k_mat) + 0.3 * jax.random.normal(key, (obs.shape[0], ACT))
 
-    from benchmarks.floor import before_step  # the scan as it was, every draw inside its step
+    from benchmarks.floor import before_step, stepwise_imagine_scan  # the scan as it was, every draw inside its step
 
     kw = dict(horizon=12, member_mode=mode, noise_std=jnp.float32(0.1), policy_fn=noisy_policy, reward_fn=_reward)
     got = jax.jit(functools.partial(dynamics.imagine, unroll=unroll, **kw))(
         params, NRM, policy_params=K_MAT, start_obs=s0, key=jax.random.PRNGKey(3))
     with before_step():
+        assert imagination.imagine_scan is stepwise_imagine_scan  # the scan that dynamics.imagine looks up
         want = jax.jit(functools.partial(dynamics.imagine, **kw))(params, NRM, policy_params=K_MAT, start_obs=s0,
                                                                    key=jax.random.PRNGKey(3))
     for a, b in zip(got, want):
