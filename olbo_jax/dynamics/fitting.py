@@ -62,7 +62,7 @@ class DynamicsConfig:
       obs_size, action_size: state and action dimensions.
       ensemble_size: ``E``, the number of members (1 = the paper's single model).
       hidden: hidden layer widths (E.3: two layers of 500).
-      norm: the loss, one of ``"mse"``, ``"l2"``, ``"l1"`` (module docstring).
+      norm: the loss, a name of :data:`~olbo_jax.dynamics.loss.ERROR_NORMS` (``"mse"``, ``"l2"``, ``"l1"``).
       horizon_h: ``H`` of the H-step loss (1 = the one-step loss).
       batch_size: minibatch per member per gradient step (E.4.2: 512).
       holdout_every: slot ``i`` is held out (never trained on, used for the held-out error) when

@@ -1,11 +1,11 @@
 """Imagined rollouts through the model: the scan that every imagined batch runs.
 
-Algorithm 1 maximises the imaginary value ``V^{pi, M_hat}``, the return of the policy in the learned model;
-its estimates come from trajectories of the policy in the model, whose rewards are the env's closed form
-``r(s, a, s')`` of the model's states. :func:`imagine_scan` is the one scan of such trajectories, given how
-the model takes a step: :func:`imagine` steps the ensemble's mean (section 5's policy phase, as ME-TRPO
-does), optionally with a fixed Gaussian noise, and :func:`olbo_jax.augmented.imagine` steps ``pi~``'s own
-model samples (appendix E.1, eqs. (E.1), (E.2)).
+Algorithm 1 maximises the imaginary value ``V^{pi, M}`` (less a discrepancy bound) over the policy and the
+model; it is estimated on trajectories of the policy in the model, rewarded by the env's closed form
+``r(s, a, s')``. :func:`imagine_scan` is the one scan of such trajectories, given how the model takes a step:
+:func:`imagine` takes a member's prediction, with an optional fixed Gaussian noise (the policy phase on
+imagined batches), and :func:`olbo_jax.augmented.imagine` a sample of ``pi~``'s learned Gaussian model
+(appendix E.1, eqs. (E.1), (E.2)).
 
 Members. At every step each trajectory takes the prediction of one ensemble member: a fresh uniform draw
 per trajectory per step (``member_mode="random"``, as ME-TRPO) or one draw per trajectory kept for the
