@@ -9,7 +9,7 @@ radii from 0.005 to 0.02, as a sweep would):
 
 - ``update``: one TRPO step (10 CG iterations, 15 line-search candidates) on given advantages;
 - ``learner``: MF-TRPO's learner side, baseline prediction, GAE, the TRPO step, the normaliser update and
-  the baseline refit (everything of ``mf_trpo_iteration`` but the env rollout).
+  the baseline refit (everything of ``policy_phases.real_iteration`` but the env rollout).
 
 The data are made beforehand and not timed. Timed after a compiling warm-up call; the median of
 ``repeats`` calls. Prints a table.

@@ -3,9 +3,10 @@
 Modules (one per concept of the paper): ``envs`` (the tasks), ``rollout`` (real MJX episodes with OU
 noise), ``buffer`` (FIFO replay), ``dynamics`` (the ensemble, the losses of section 4.1, ``fit``,
 ``imagine``), ``policy`` (Gaussian MLP, linear baseline, rllab's TRPO batch update), ``trpo`` (the
-natural-gradient step), ``augmented`` (the augmented policy of appendix E.1), ``mf_trpo``, ``algorithms``
-(the registry of algorithm specs), ``phases`` (the run's state and the stage's phases), ``olbo`` (OLBO's
-joint phase, section 5), ``stage`` (the stage of section 5, composed from an algorithm's spec), ``sweep``
+natural-gradient step), ``augmented`` (the augmented policy of appendix E.1), ``algorithms`` (the
+registry of algorithm specs), ``train_state`` (the run's state and the static setup its phases read),
+``phases`` (the phases every stage shares: collect, fit the model, evaluate), ``policy_phases`` (MB-TRPO's
+and MF-TRPO's policy phases), ``olbo`` (OLBO's joint phase, section 5), ``stage`` (the stage of section 5, composed from an algorithm's spec), ``sweep``
 (vmap and sharding), ``config`` (each field declared once: its help, range and presets' values), ``norms``
 (the model losses' names), ``train`` (the host loop), ``policy_io`` (a trained policy: load, evaluate,
 export), ``render`` (videos), ``gym`` (the tasks as Gymnasium envs), ``theory`` (sections 3-4 exactly on

@@ -14,44 +14,29 @@ for the first ``warmup_stages`` stages (3, "9e4 steps"), then alternates, in eac
 Phase 2 (the full fit) still runs in joint stages: it first fits the model, as moved by the last stage's
 joint steps, to the newly collected data, and the alternation starts from there. The choice of phase 3 is
 a ``lax.cond`` on the stage counter, so a sweep stays one program (:func:`policy_phase`).
+
+A joint TRPO step is MB-TRPO's iteration (:func:`olbo_jax.policy_phases.imagined_iteration`: start states
+from the buffer, the batch's metrics, D^G's critic) with :func:`joint_step` in place of the policy's: the
+batch imagined by ``pi~`` and the step taken on ``pi~``.
 """
 
 from __future__ import annotations
+
+import functools
 
 import jax
 import jax.numpy as jnp
 
 from olbo_jax import augmented
 from olbo_jax import dynamics
+from olbo_jax import phases
 from olbo_jax import policy as pol
-from olbo_jax import trpo as trpo_lib
+from olbo_jax import policy_phases
 from olbo_jax.config import HParams
-from olbo_jax.phases import (
-    Metrics,
-    Setup,
-    TrainState,
-    advantages,
-    all_finite,
-    dg_extra_loss,
-    imagined_batch_metrics,
-    imagined_policy_phase,
-    iteration_metrics,
-    split,
-    train_critic,
-    trpo_hparams,
-    trpo_metrics,
-)
+from olbo_jax.train_state import Metrics, Setup, TrainState, split
 
 # metrics only the joint phase measures; a warm-start stage reports them as 0 (the keys of every stage agree)
 JOINT_ONLY = ("olbo_policy_kl", "olbo_model_kl", "olbo_policy_dkl", "olbo_model_loss", "olbo_joint")
-
-
-def joint_optimizer(s: Setup) -> trpo_lib.TRPO:
-    """The joint step's TRPO, on :func:`olbo_jax.augmented.blocks` of ``pi~``: one CG per block if
-    ``olbo_block_cg``."""
-    config = s.config
-    return trpo_lib.trpo(cg_iters=config.cg_iters, max_backtracks=config.max_backtracks, block_cg=config.olbo_block_cg,
-                         line_search=config.trpo_line_search)
 
 
 def model_step(s: Setup, state: TrainState, hp: HParams, slots: tuple[jax.Array, jax.Array]) -> tuple[TrainState, jax.Array]:
@@ -70,33 +55,31 @@ def model_step(s: Setup, state: TrainState, hp: HParams, slots: tuple[jax.Array,
     model = state.model
     params, opt_state, losses = dynamics.adam_step(
         model.params, model.opt_state, model.normaliser, state.buffer.data, start, hp.model_lr,
-        horizon=cfg.horizon_h, norm=cfg.norm, extra_loss=dg_extra_loss(s, state, hp),
+        horizon=cfg.horizon_h, norm=cfg.norm, extra_loss=phases.dg_extra_loss(s, state, hp),
     )
     return state.replace(model=model.replace(params=params, opt_state=opt_state)), losses.mean()
 
 
-def joint_iteration(s: Setup, state: TrainState, hp: HParams, policy_ref: pol.PolicyParams) -> tuple[TrainState, Metrics]:
-    """One TRPO step of ``pi~ = (pi, M)`` jointly (appendix E.1) on a fresh batch of its own rollouts.
+def joint_step(s: Setup, state: TrainState, hp: HParams, start: jax.Array, key: jax.Array, policy_ref: pol.PolicyParams):
+    """OLBO's step of :func:`olbo_jax.policy_phases.imagined_iteration`: one TRPO step of ``pi~ = (pi, M)``
+    jointly (appendix E.1) on a fresh batch of its own rollouts from ``start`` ``[B, obs_dim]``.
 
     rllab's order, as :func:`olbo_jax.policy.trpo_batch_update`: advantages from the baseline fitted on the
     previous batch, the step, then the baseline refitted to this batch. ``policy_ref`` is ``pi_k``, the
     centre of the optional neighbourhood ``d_KL(pi, pi_k) <= kl_radius`` of eq. (4.3).
     """
-    state, key = split(state)
-    k_start, k_imagine = jax.random.split(key)
-    start = dynamics.sample_start_obs(state.buffer, k_start, s.config.imagined_trajectories)
     params = augmented.AugmentedParams(state.policy, state.model.params, state.model_log_std)
     normaliser = state.model.normaliser
     batch, member = augmented.imagine(
-        params, state.obs_norm, normaliser, s.env.reward, start, k_imagine,
+        params, state.obs_norm, normaliser, s.env.reward, start, key,
         horizon=s.config.imagine_horizon, member_mode=s.config.imagine_member, obs_bound=hp.imagine_obs_bound,
         unroll=s.config.imagine_unroll,
     )
-    features, _, adv, returns = advantages(state, batch, hp, s.config.trpo_fused_gae)
+    features, _, adv, returns = policy_phases.advantages(s, state, hp, batch)
     new, trpo_state, info = augmented.trpo_step(
-        joint_optimizer(s), state.trpo_state, params, state.obs_norm, normaliser, batch, member, adv,
-        hparams=trpo_hparams(hp), policy_ref=policy_ref if s.config.olbo_policy_kl else None, delta=hp.kl_radius,
-        model_kl_weight=hp.olbo_model_kl_weight,
+        s.joint_optimizer, state.trpo_state, params, state.obs_norm, normaliser, batch, member, adv,
+        hparams=policy_phases.trpo_hparams(hp), policy_ref=policy_ref if s.config.olbo_policy_kl else None,
+        delta=hp.kl_radius, model_kl_weight=hp.olbo_model_kl_weight,
     )
     policy_kl, model_kl = augmented.kl_parts(params, new, state.obs_norm, normaliser, batch.obs, batch.action, member)
     state = state.replace(
@@ -104,14 +87,12 @@ def joint_iteration(s: Setup, state: TrainState, hp: HParams, policy_ref: pol.Po
         baseline=pol.baseline_fit(features, returns), trpo_state=trpo_state,
     )
     metrics = {
-        **imagined_batch_metrics(batch, normaliser),
-        **trpo_metrics(info),
         "olbo_policy_kl": policy_kl,
         "olbo_model_kl": model_kl,
         "olbo_policy_dkl": jnp.sqrt(jnp.maximum(  # d_KL(pi, pi_k) of eq. (4.3); rounding can make the KL -0
             augmented.policy_neighbourhood_kl(new.policy, policy_ref, state.obs_norm, batch.obs), 0.0)),
     }
-    return train_critic(s, state, hp, batch, metrics)
+    return state, batch, info, metrics
 
 
 def joint_round(s: Setup, state: TrainState, hp: HParams, policy_ref, slots) -> tuple[TrainState, Metrics]:
@@ -119,8 +100,9 @@ def joint_round(s: Setup, state: TrainState, hp: HParams, policy_ref, slots) -> 
     state, losses = jax.lax.scan(
         lambda st, _: model_step(s, st, hp, slots), state, None, length=s.config.olbo_model_steps
     )
+    step = functools.partial(joint_step, policy_ref=policy_ref)
     state, m = jax.lax.scan(
-        lambda st, _: joint_iteration(s, st, hp, policy_ref), state, None, length=s.config.olbo_trpo_steps
+        lambda st, _: policy_phases.imagined_iteration(s, st, hp, step), state, None, length=s.config.olbo_trpo_steps
     )
     return state, {"olbo_model_loss": losses.mean(), **{k: v.mean() for k, v in m.items()}}
 
@@ -137,14 +119,13 @@ def joint_phase(s: Setup, state: TrainState, hp: HParams) -> tuple[TrainState, M
     state, m = jax.lax.scan(
         lambda st, _: joint_round(s, st, hp, policy_ref, slots), state, None, length=s.config.olbo_rounds
     )
-    metrics = iteration_metrics(m, True)
-    metrics.update(olbo_joint=jnp.ones(()), finite_policy=all_finite((state.policy, state.model.params, state.model_log_std)))
-    return state, metrics
+    metrics = policy_phases.phase_metrics(m, (state.policy, state.model.params, state.model_log_std))
+    return state, {**metrics, "olbo_joint": jnp.ones(())}
 
 
 def warmup_phase(s: Setup, state: TrainState, hp: HParams) -> tuple[TrainState, Metrics]:
     """OLBO's warm start: exactly L1-MB-TRPO's policy phase; the joint-only metrics are 0."""
-    state, metrics = imagined_policy_phase(s, state, hp)
+    state, metrics = policy_phases.imagined_policy_phase(s, state, hp)
     return state, {**metrics, **{k: jnp.zeros(()) for k in JOINT_ONLY}}
 
 

@@ -329,7 +329,7 @@ def trpo_batch_update(
 
     Args:
       state: any ``flax.struct`` dataclass with fields ``policy``, ``obs_norm``, ``baseline`` and
-        ``trpo_state`` (the stage's ``TrainState``, :class:`olbo_jax.mf_trpo.MFTRPOState`); only those change.
+        ``trpo_state`` (the stage's :class:`olbo_jax.train_state.TrainState`); only those change.
     Returns:
       ``(state, TRPOInfo, explained variance of the values)``.
     """

@@ -23,10 +23,10 @@ stream is the flag-off one, so the two settings train on the same random draws.
 
 The algorithms are configurations of this one stage: each is a registered spec (:mod:`olbo_jax.algorithms`)
 that says whether there is a model, its loss norm and which policy phase runs, and :func:`make_stage`
-composes the phases (:mod:`olbo_jax.phases`) from it. ``mse-``, ``l1-`` and
+composes the phases (:mod:`olbo_jax.phases`, :mod:`olbo_jax.policy_phases`) from it. ``mse-``, ``l1-`` and
 ``l2-mb-trpo`` differ only in the model loss's norm (``mb-trpo`` trains several of them in one program, the
 norm a traced index per run, ``HParams.model_loss``); ``mf-trpo`` has no model and spends the same real
-sample budget on TRPO steps over real batches (:mod:`olbo_jax.mf_trpo`).
+sample budget on TRPO steps over real batches (:mod:`olbo_jax.policy_phases`).
 
 ``olbo`` (section 5, :mod:`olbo_jax.olbo`) is L1-MB-TRPO for its first ``warmup_stages`` stages (3); from
 then on phase 3 is the joint phase: rounds of model steps of the L1 loss on real minibatches and TRPO steps
@@ -56,9 +56,11 @@ from olbo_jax import dynamics
 from olbo_jax import olbo
 from olbo_jax import phases
 from olbo_jax import policy as pol
+from olbo_jax import policy_phases
+from olbo_jax import train_state
 from olbo_jax import trpo as trpo_lib
 from olbo_jax.config import Config, HParams
-from olbo_jax.phases import Metrics, TrainState  # noqa: F401  (TrainState: the public name, olbo_jax.TrainState)
+from olbo_jax.train_state import Metrics, TrainState  # noqa: F401  (TrainState: the public name, olbo_jax.TrainState)
 
 # phase(state, hparams, stage=None) -> (state, metrics); ``stage`` is the optional unbatched stage counter
 # that only a policy phase switching on it reads (OLBO's), so that every phase and the step run alike
@@ -68,14 +70,14 @@ Phase = Callable[..., tuple[TrainState, Metrics]]
 PHASES = ("collect", "model", "policy", "eval")
 
 # an algorithm spec's ``policy_phase`` -> its phase function, ``(setup, state, hparams, stage=None)``
-POLICY_PHASES: dict[str, phases.PhaseFn] = {
-    "imagined": phases.imagined_policy_phase,
-    "real": phases.real_policy_phase,
+POLICY_PHASES: dict[str, train_state.PhaseFn] = {
+    "imagined": policy_phases.imagined_policy_phase,
+    "real": policy_phases.real_policy_phase,
     "olbo": olbo.policy_phase,
 }
 
 
-def register_policy_phase(name: str, phase: phases.PhaseFn) -> None:
+def register_policy_phase(name: str, phase: train_state.PhaseFn) -> None:
     """Adds a policy phase that an :class:`olbo_jax.algorithms.AlgorithmSpec` can name."""
     if name in POLICY_PHASES:
         raise ValueError(f"policy phase {name!r} is registered already")
@@ -120,10 +122,10 @@ def dynamics_config(config: Config, env) -> dynamics.DynamicsConfig:
     )
 
 
-def setup(config: Config, env) -> phases.Setup:
-    """The static pieces of ``config``'s phases on ``env``."""
+def setup(config: Config, env) -> train_state.Setup:
+    """The static pieces of ``config``'s phases on ``env``: every component setting, built once here."""
     spec = config.spec
-    return phases.Setup(
+    return train_state.Setup(
         config=config,
         spec=spec,
         env=env,
@@ -137,6 +139,13 @@ def setup(config: Config, env) -> phases.Setup:
             if spec.model
             else 0
         ),
+        # the joint step's TRPO, on augmented.blocks of pi~: one CG per block if olbo_block_cg
+        joint_optimizer=(
+            trpo_lib.trpo(cg_iters=config.cg_iters, max_backtracks=config.max_backtracks,
+                          block_cg=config.olbo_block_cg, line_search=config.trpo_line_search)
+            if spec.model_noise
+            else None
+        ),
     )
 
 
@@ -145,7 +154,7 @@ def _step(stage_phases: tuple[Phase, ...], state: TrainState, hp: HParams, stage
     metrics: Metrics = {}
     for phase in stage_phases:
         state, m = phase(state, hp, stage)
-        phases.merge(metrics, m)
+        train_state.merge(metrics, m)
     return state, metrics
 
 

@@ -20,7 +20,7 @@ import jax
 import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
-from olbo_jax import envs, phases
+from olbo_jax import envs, train_state
 from olbo_jax.config import Config, HParams, stack_hparams, sweep_runs
 from olbo_jax.stage import Stage, TrainState, make_stage
 
@@ -169,6 +169,6 @@ class Sweep:
             state, m = self.run_phase(name, state, stage)
             if not fused:
                 times[f"time_{name}"] = time.perf_counter() - t0
-            phases.merge(metrics, m)
+            train_state.merge(metrics, m)
         times["time_stage"] = time.perf_counter() - t_stage
         return state, jax.device_get(metrics), times

@@ -6,7 +6,7 @@ import jax
 import numpy as np
 import pytest
 
-from olbo_jax import algorithms, phases, stage
+from olbo_jax import algorithms, policy_phases, stage
 from olbo_jax import config as cfg
 from olbo_jax.sweep import Sweep, make_env
 
@@ -43,7 +43,7 @@ def test_an_algorithm_without_a_model_refuses_what_needs_one(algo):
 
 def _toy_policy_phase(s, state, hp, stage=None):
     """MB-TRPO's policy phase, then a metric of its own: a phase function a new algorithm brings."""
-    state, metrics = phases.imagined_policy_phase(s, state, hp, stage)
+    state, metrics = policy_phases.imagined_policy_phase(s, state, hp, stage)
     return state, {**metrics, "toy_policy_std": jax.numpy.exp(state.policy.log_std).mean()}
 
 

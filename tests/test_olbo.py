@@ -24,8 +24,10 @@ from olbo_jax import discrepancy as dg
 from olbo_jax import dynamics
 from olbo_jax import phases
 from olbo_jax import policy as pol
+from olbo_jax import policy_phases
 from olbo_jax import trpo as trpo_lib
 from olbo_jax.rollout import Transition
+from olbo_jax.train_state import Setup, TrainState
 
 from helpers import assert_pinned, metrics, olbo
 
@@ -438,14 +440,14 @@ def test_critic_learns_the_value_of_a_constant_reward():
 def _critic_stage_state(stage: int):
     critic = dg.critic_init(jax.random.PRNGKey(17), OBS, (16, 16))
     model = dynamics.DynamicsState(params=None, opt_state=None, normaliser=_normaliser(), num_fits=jnp.ones((), jnp.int32))
-    return phases.TrainState(policy=None, obs_norm=None, baseline=None, trpo_state=None, model=model, buffer=None,
-                                key=None, stage=jnp.asarray(stage, jnp.int32), env_steps=None, critic=critic)
+    return TrainState(policy=None, obs_norm=None, baseline=None, trpo_state=None, model=model, buffer=None,
+                      key=None, stage=jnp.asarray(stage, jnp.int32), env_steps=None, critic=critic)
 
 
 def test_critic_is_frozen_from_the_set_stage_on_and_dg_weighs_in_only_then():
     config = cfg.Config(dg_coef=(1e-3,), dg_critic_stages=3)
-    setup = phases.Setup(config, spec=config.spec, env=None, optimizer=None, policy_config=None,
-                         dyn_config=None, fit_steps=0, use_dg=config.uses_discrepancy)
+    setup = Setup(config, spec=config.spec, env=None, optimizer=None, policy_config=None,
+                  dyn_config=None, fit_steps=0, use_dg=config.uses_discrepancy)
     hp = cfg.stack_hparams(cfg.sweep_runs(config))
     hp = jax.tree_util.tree_map(lambda x: x[0], hp)
     batch = _td_batch(jax.random.PRNGKey(18))
@@ -454,7 +456,7 @@ def test_critic_is_frozen_from_the_set_stage_on_and_dg_weighs_in_only_then():
     per_member = jax.tree_util.tree_map(lambda x: jnp.stack([x, x]), real)
     for stage in range(5):
         state = _critic_stage_state(stage)
-        new, m = phases.train_critic(setup, state, hp, batch, {})
+        new, m = policy_phases.train_critic(setup, state, hp, batch, {})
         frozen = stage >= 3
         same = all(bool(jnp.all(a == b)) for a, b in zip(jax.tree_util.tree_leaves(new.critic), jax.tree_util.tree_leaves(state.critic)))
         assert same == frozen, stage

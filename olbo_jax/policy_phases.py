@@ -1,0 +1,175 @@
+"""Phase 3 of the TRPO baselines (section 5, E.4.3), and the pieces another algorithm's policy phase reuses.
+
+MB-TRPO's phase (:func:`imagined_policy_phase`) and MF-TRPO's (:func:`real_policy_phase`) are one loop, a
+scan of iterations, each a fresh batch ``[N, T, ...]`` and one TRPO step of the policy by rllab's batch
+update (:func:`batch_update`: advantages from the baseline fitted on the previous batch, the step, the
+baseline refitted to this batch):
+
+* MB-TRPO (:func:`imagined_iteration`): ``trpo_iters_per_stage`` steps (E.4.3: 100), each on
+  ``trpo_batch_size`` imagined samples (4000) started from buffer states;
+* MF-TRPO (:func:`real_iteration`): ``mf_iters_per_stage`` steps, each on ``mf_episodes_per_iter`` real
+  episodes of the stochastic policy (4000 samples: 20 episodes of 200 steps), which spend the real sample
+  budget a model-based stage collects: rllab's ``BatchPolopt.train`` loop with ``TRPO``. A real batch also
+  updates the observation normaliser (the policy rebased, so unchanged by it).
+
+Another algorithm's policy phase (OLBO's, :mod:`olbo_jax.olbo`) is built from :func:`imagined_policy_phase`,
+:func:`imagined_iteration` with a ``step`` of its own (how the batch is imagined, what the TRPO step
+moves), :func:`advantages` and :func:`trpo_hparams` (what a step reads of the run and of the
+hyperparameters), and :func:`phase_metrics` (a phase's metrics from its iterations').
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+from olbo_jax import discrepancy
+from olbo_jax import dynamics
+from olbo_jax import policy as pol
+from olbo_jax import rollout
+from olbo_jax import trpo as trpo_lib
+from olbo_jax.config import HParams
+from olbo_jax.phases import all_finite
+from olbo_jax.train_state import COUNTS, Metrics, Setup, TrainState, split
+
+
+def trpo_hparams(hp: HParams) -> trpo_lib.TRPOHParams:
+    """The TRPO step's traced hyperparameters: the radius ``max_kl`` (E.4.3) and the Fisher damping."""
+    return trpo_lib.TRPOHParams(max_kl=hp.max_kl, damping=hp.cg_damping)
+
+
+def advantages(s: Setup, state: TrainState, hp: HParams, batch: rollout.Transition):
+    """:func:`olbo_jax.policy.advantages` of a batch ``[N, T, ...]`` under the run's normaliser and baseline:
+    ``(baseline features, values, normalised GAE advantages, discounted returns)``."""
+    return pol.advantages(state.obs_norm, state.baseline, batch, discount=hp.discount, gae_lambda=hp.gae_lambda,
+                          fused_gae=s.config.trpo_fused_gae)
+
+
+def batch_update(s: Setup, state: TrainState, hp: HParams, batch: rollout.Transition, *, real: bool):
+    """One TRPO step of the policy on ``batch`` ``[N, T, ...]``, :func:`olbo_jax.policy.trpo_batch_update`
+    with the setup's optimizer; ``-> (state, TRPOInfo)``.
+
+    ``real``: a batch of real episodes (MF-TRPO), which stores the executed, clipped actions and updates the
+    observation normaliser; an imagined batch stores the Gaussian samples themselves (the model sees them
+    clipped) and leaves the normaliser to the collection phase.
+    """
+    state, info, _ = pol.trpo_batch_update(
+        state, batch, s.optimizer, discount=hp.discount, gae_lambda=hp.gae_lambda, trpo_hparams=trpo_hparams(hp),
+        clipped_actions=real, update_normaliser=real, fused_gae=s.config.trpo_fused_gae,
+    )
+    return state, info
+
+
+def _trpo_metrics(info: trpo_lib.TRPOInfo) -> Metrics:
+    """A TRPO step's KL, surrogate gain and acceptance."""
+    return {
+        "kl": info.kl_after,
+        "surrogate_gain": info.surrogate_after - info.surrogate_before,
+        "accepted": info.accepted.astype(jnp.float32),
+    }
+
+
+def policy_step(s: Setup, state: TrainState, hp: HParams, start: jax.Array, key: jax.Array):
+    """MB-TRPO's step of :func:`imagined_iteration`: the policy's imagined batch ``[B, T, ...]`` from
+    ``start`` ``[B, obs_dim]`` (E.4.3), then :func:`batch_update` on it; ``-> (state, batch, TRPOInfo, {})``."""
+    batch = dynamics.imagine(
+        state.model.params, state.model.normaliser, pol.policy_fn, (state.policy, state.obs_norm),
+        s.env.reward, start, key, horizon=s.config.imagine_horizon, member_mode=s.config.imagine_member,
+        obs_bound=hp.imagine_obs_bound, unroll=s.config.imagine_unroll,
+    )
+    state, info = batch_update(s, state, hp, batch, real=False)
+    return state, batch, info, {}
+
+
+def imagined_iteration(s: Setup, state: TrainState, hp: HParams, step=policy_step) -> tuple[TrainState, Metrics]:
+    """One TRPO step on a fresh imagined batch started from ``imagined_trajectories`` buffer states (E.4.3).
+
+    ``step(s, state, hp, start, key) -> (state, batch, TRPOInfo, metrics)`` imagines the batch ``[B, T, ...]``
+    from ``start`` ``[B, obs_dim]`` with ``key`` and takes the TRPO step on it (:func:`policy_step`:
+    MB-TRPO's). The iteration adds the batch's metrics (:func:`imagined_batch_metrics`) and the step's, and
+    with D^G on trains the critic on the batch (:func:`train_critic`).
+    """
+    state, key = split(state)
+    k_start, k_imagine = jax.random.split(key)
+    start = dynamics.sample_start_obs(state.buffer, k_start, s.config.imagined_trajectories)
+    state, batch, info, metrics = step(s, state, hp, start, k_imagine)
+    metrics = {**imagined_batch_metrics(batch, state.model.normaliser), **_trpo_metrics(info), **metrics}
+    return train_critic(s, state, hp, batch, metrics)
+
+
+def imagined_batch_metrics(batch: rollout.Transition, normaliser: dynamics.Normaliser) -> Metrics:
+    """How far an imagined batch ``[N, T, ...]`` strays: its mean and median return, and its largest
+    ``|obs - obs_mean| / obs_std`` (the model's input normalisation, E.4.2; the real data sits within a few).
+
+    A ReLU ensemble rolled out of its data grows with its input, so a few diverging trajectories can carry
+    the mean return to +-1e7 while the median stays at the scale of the real returns.
+    """
+    returns = rollout.episode_returns(batch)
+    z = jnp.abs((batch.obs - normaliser.obs_mean) / normaliser.obs_std)
+    return {"batch_return": returns.mean(), "batch_return_median": jnp.median(returns), "batch_obs_zmax": z.max()}
+
+
+def train_critic(s: Setup, state: TrainState, hp: HParams, batch: rollout.Transition, metrics: Metrics):
+    """D^G's critic: ``dg_critic_steps`` TD(0) steps on an imagined batch while stage < ``dg_critic_stages``."""
+    if not s.use_dg:
+        return state, metrics
+    critic, losses = state.critic, []
+    active = state.stage < s.config.dg_critic_stages
+    for _ in range(s.config.dg_critic_steps):  # small and static
+        critic, loss = discrepancy.critic_update(
+            critic, batch, state.model.normaliser, discount=hp.discount, learning_rate=hp.dg_critic_lr,
+            tau=hp.dg_tau, active=active,
+        )
+        losses.append(loss)
+    return state.replace(critic=critic), {**metrics, "dg_critic_loss": jnp.stack(losses).mean()}
+
+
+def real_iteration(s: Setup, state: TrainState, hp: HParams) -> tuple[TrainState, Metrics]:
+    """One MF-TRPO iteration: ``mf_episodes_per_iter`` real episodes of the stochastic policy (no OU noise),
+    then :func:`batch_update` on them; the real steps count in ``env_steps``.
+
+    ``batch_return`` is the mean return of the episodes, the policy's *before* the step (rllab's
+    ``AverageReturn``).
+    """
+    state, key = split(state)
+    batch = rollout.collect(
+        s.env, pol.policy_fn, (state.policy, state.obs_norm), key,
+        num_episodes=s.config.mf_episodes_per_iter, episode_length=s.config.episode_length, ou_sigma=0.0,
+    )
+    state, info = batch_update(s, state, hp, batch, real=True)
+    metrics = {"batch_return": rollout.episode_returns(batch).mean(), "physics_unstable": rollout.physics_unstable(batch),
+               **_trpo_metrics(info)}
+    return state.replace(env_steps=state.env_steps + batch.reward.size), metrics
+
+
+def phase_metrics(m: Metrics, params, model_based: bool = True) -> Metrics:
+    """A policy phase's metrics from its iterations' ``m`` (leaves ``[iterations]``): means of ``trpo_*``,
+    the batch return, ``dg_*`` and ``olbo_*`` as named, the :data:`~olbo_jax.train_state.COUNTS` summed, and
+    ``finite_policy``: every leaf of ``params`` (what the phase moved) finite."""
+    batch_keys = {"batch_return", "batch_return_median", "batch_obs_zmax", *COUNTS}
+    metrics = {(k if k.startswith(("dg_", "olbo_")) else f"trpo_{k}"): v.mean() for k, v in m.items() if k not in batch_keys}
+    metrics.update({k: m[k].sum() for k in COUNTS if k in m})  # counts over the iterations' real batches
+    # model-based: the return of imagined batches; mf-trpo: of the real batches (its exploration)
+    metrics["imagined_return" if model_based else "train_return"] = m["batch_return"].mean()
+    if model_based:  # means over the phase's batches of each batch's median return and largest |z|
+        metrics.update(imagined_return_median=m["batch_return_median"].mean(), imagined_obs_zmax=m["batch_obs_zmax"].mean())
+    metrics["finite_policy"] = all_finite(params)
+    return metrics
+
+
+def _iterations(s: Setup, state: TrainState, hp: HParams, iteration, length: int, model_based: bool):
+    """``length`` TRPO iterations of the policy alone in one scan, then :func:`phase_metrics`."""
+    state, m = jax.lax.scan(lambda st, _: iteration(s, st, hp), state, None, length=length)
+    return state, phase_metrics(m, state.policy, model_based)
+
+
+def imagined_policy_phase(s: Setup, state: TrainState, hp: HParams, stage: jax.Array | None = None):
+    """Phase 3 of MB-TRPO: ``trpo_iters_per_stage`` TRPO steps of the policy, each on a fresh imagined batch
+    of ``trpo_batch_size`` samples started from buffer states (E.4.3: 100 steps of 4000)."""
+    return _iterations(s, state, hp, imagined_iteration, s.config.trpo_iters_per_stage, True)
+
+
+def real_policy_phase(s: Setup, state: TrainState, hp: HParams, stage: jax.Array | None = None):
+    """Phase 3 of MF-TRPO: ``mf_iters_per_stage`` TRPO steps on real batches, which spend the real sample
+    budget a model-based stage collects."""
+    return _iterations(s, state, hp, real_iteration, s.config.mf_iters_per_stage, False)
