@@ -197,6 +197,22 @@ def _failed_runs(rows: list[dict[str, Any]]) -> set[int]:
     return {r["run"] for r in rows if r.get("failed")}
 
 
+@dataclasses.dataclass(frozen=True)
+class _Options:
+    """How :func:`train` runs a sweep (its keyword arguments); none changes what the sweep computes."""
+
+    resume: bool = False
+    progress: bool = True
+    fused: bool = False
+    on_nonfinite: str = "stop"
+    deadline: float | None = None
+    tensorboard: bool = False
+
+    def __post_init__(self):
+        if self.on_nonfinite not in ("stop", "mask"):
+            raise ValueError(f"on_nonfinite must be 'stop' or 'mask', got {self.on_nonfinite!r}")
+
+
 def train(
     config: Config,
     out: Path,
@@ -230,13 +246,30 @@ def train(
     from olbo_jax.checkpoint import Checkpointer
 
     clock.mark("imports")
-    if on_nonfinite not in ("stop", "mask"):
-        raise ValueError(f"on_nonfinite must be 'stop' or 'mask', got {on_nonfinite!r}")
+    options = _Options(resume, progress, fused, on_nonfinite, deadline, tensorboard)
     if tensorboard:
         from olbo_jax import tblog
 
         tblog.require()
-    out = Path(out)
+    out, sweep = _open_run(config, Path(out), resume, clock)
+    print(
+        f"olbo: {config.algo} on {config.env}, {sweep.num_runs} run(s) on {len(sweep.devices)} "
+        f"{sweep.devices[0].platform} device(s)",
+        file=sys.stderr, flush=True,
+    )
+    with _StopSignals() as stop:
+        try:
+            ckpt = Checkpointer(out / runlog.CHECKPOINT_DIR, keep=config.keep_checkpoints)
+            return _loop(_Run(sweep, out, ckpt, clock, stop, options))
+        except OSError as err:
+            print(f"olbo: write error in {out}: {err.strerror or err}; the files keep their last whole state",
+                  file=sys.stderr)
+            return EXIT_WRITE
+
+
+def _open_run(config: Config, out: Path, resume: bool, clock: _HostTimes):
+    """``(this process's run folder, its sweep)``: the folder checked (:func:`prepare_run_dir`) and, for a
+    new run, ``config.json`` written; raises :class:`RunDirError` when the folder cannot hold the run."""
     process_index, process_count = jax.process_index(), jax.process_count()
     if process_count > 1:  # jax.distributed: each process trains and writes its own share of the runs
         if config.sweep_size < process_count:
@@ -257,20 +290,7 @@ def train(
             )
     except OSError as err:
         raise RunDirError(f"--out {out}: cannot write ({err.strerror or err})") from None
-    print(
-        f"olbo: {config.algo} on {config.env}, {sweep.num_runs} run(s) on {len(sweep.devices)} "
-        f"{sweep.devices[0].platform} device(s)",
-        file=sys.stderr, flush=True,
-    )
-    with _StopSignals() as stop:
-        try:
-            return _loop(config, out, sweep, Checkpointer(out / runlog.CHECKPOINT_DIR, keep=config.keep_checkpoints),
-                         clock, resume=resume, progress=progress, fused=fused, on_nonfinite=on_nonfinite, stop=stop,
-                         deadline=deadline, tensorboard=tensorboard)
-        except OSError as err:
-            print(f"olbo: write error in {out}: {err.strerror or err}; the files keep their last whole state",
-                  file=sys.stderr)
-            return EXIT_WRITE
+    return out, sweep
 
 
 class _HostTimes:
@@ -297,52 +317,75 @@ class _HostTimes:
             self._writer.close()
 
 
-def _first_state(out, sweep, ckpt, clock, resume: bool):
+@dataclasses.dataclass(frozen=True)
+class _Run:
+    """What the host loop drives: one process's sweep (whose ``config`` is the run's), its run folder,
+    checkpointer, clock and stop signals, and :func:`train`'s options."""
+
+    sweep: Any  # olbo_jax.sweep.Sweep
+    out: Path
+    ckpt: Any  # olbo_jax.checkpoint.Checkpointer
+    clock: _HostTimes
+    stop: _StopSignals
+    options: _Options
+
+
+def _first_state(run: _Run):
     """``(state, stages done)``: the newest complete checkpoint's with ``resume`` (if any), else a fresh
     one; then ``host_times.jsonl``'s start line, start-up being over."""
-    state, done = None, 0
-    clock.open(out)
-    if resume:
-        restored = ckpt.restore_latest(sweep.abstract_state())
+    state, done, clock = None, 0, run.clock
+    clock.open(run.out)
+    if run.options.resume:
+        restored = run.ckpt.restore_latest(run.sweep.abstract_state())
         if restored is not None:
             done, state = restored
             print(f"olbo: resuming after stage {done}", file=sys.stderr, flush=True)
     if state is None:
-        state = sweep.init()
+        state = run.sweep.init()
     jax.block_until_ready(state)
     clock.mark("state")
     clock.write("start", process_start=round(clock.start, 3), stages_done=done, **clock.marks)
     return state, done
 
 
-def _loop(config, out, sweep, ckpt, clock, *, resume, progress, fused, on_nonfinite, stop, deadline, tensorboard) -> int:
-    state, done = _first_state(out, sweep, ckpt, clock, resume)
-    metrics_path = out / runlog.METRICS_FILE
+def _check_rows(run: _Run, rows: list[dict[str, Any]], failed: set[int], stage: int, saved: int) -> bool:
+    """Marks the rows of failed runs (:func:`failures`), adding newly failed ones to ``failed``; ``True``
+    when one fails and ``on_nonfinite`` is ``"stop"`` (the message says so)."""
+    for row in rows:
+        bad = failures(row)
+        if bad and row["run"] not in failed and run.options.on_nonfinite == "stop":
+            print(f"olbo: {', '.join(bad)} in seed {row['seed']} (run {row['run']}) at stage "
+                  f"{stage}; stopped, the checkpoint after stage {saved} is kept", file=sys.stderr)
+            return True
+        if bad and row["run"] not in failed:
+            print(f"olbo: {', '.join(bad)} in seed {row['seed']} (run {row['run']}) at stage "
+                  f"{stage}; masking that run, the others carry on", file=sys.stderr)
+            failed.add(row["run"])
+        if row["run"] in failed:
+            row["failed"] = True
+    return False
+
+
+def _loop(run: _Run) -> int:
+    sweep, options, stop = run.sweep, run.options, run.stop
+    config = sweep.config
+    state, done = _first_state(run)
+    metrics_path = run.out / runlog.METRICS_FILE
     runlog.truncate_metrics(metrics_path, keep_stages_below=done)
     kept = runlog.read_metrics(metrics_path)
     failed = _failed_runs(kept)
     writer = runlog.MetricsWriter(metrics_path)
-    live = _live_writer(out, sweep, kept) if tensorboard else None
-    bar = _Progress(config.stages, done, progress)
+    live = _live_writer(run.out, sweep, kept) if options.tensorboard else None
+    bar = _Progress(config.stages, done, options.progress)
     saved = done
     try:
         for stage in range(done, config.stages):
-            state, metrics, times = sweep.run_stage(state, fused=fused)
-            if deadline is not None and time.monotonic() > deadline and stop.requested is None:
+            state, metrics, times = sweep.run_stage(state, fused=options.fused)
+            if options.deadline is not None and time.monotonic() > options.deadline and stop.requested is None:
                 stop.requested = "deadline"
             rows = _rows(sweep, metrics, times, stage)
-            for row in rows:
-                bad = failures(row)
-                if bad and row["run"] not in failed and on_nonfinite == "stop":
-                    print(f"olbo: {', '.join(bad)} in seed {row['seed']} (run {row['run']}) at stage "
-                          f"{stage}; stopped, the checkpoint after stage {saved} is kept", file=sys.stderr)
-                    return EXIT_NONFINITE
-                if bad and row["run"] not in failed:
-                    print(f"olbo: {', '.join(bad)} in seed {row['seed']} (run {row['run']}) at stage "
-                          f"{stage}; masking that run, the others carry on", file=sys.stderr)
-                    failed.add(row["run"])
-                if row["run"] in failed:
-                    row["failed"] = True
+            if _check_rows(run, rows, failed, stage, saved):
+                return EXIT_NONFINITE
             writer.write(rows)
             if live is not None:
                 live.write(rows)
@@ -350,8 +393,8 @@ def _loop(config, out, sweep, ckpt, clock, *, resume, progress, fused, on_nonfin
             if (stage + 1) % config.checkpoint_every == 0 or last or stop.requested:
                 # the stage's metrics are on disk before its checkpoint can be: a resume from it never
                 # lacks them. The save goes on in the background while the next stage runs.
-                blocked = ckpt.save(stage + 1, state)
-                clock.write("save", stage=stage + 1, blocked_s=round(blocked, 4))
+                blocked = run.ckpt.save(stage + 1, state)
+                run.clock.write("save", stage=stage + 1, blocked_s=round(blocked, 4))
                 saved = stage + 1
             good = [r["eval_return"] for r in rows if not r.get("failed")]
             bar.update(stage + 1, rows[0]["env_steps"], float(np.mean(good)) if good else float("nan"))
@@ -359,21 +402,29 @@ def _loop(config, out, sweep, ckpt, clock, *, resume, progress, fused, on_nonfin
                 print(f"olbo: stopped after stage {stage + 1} ({stop.requested}); --resume continues",
                       file=sys.stderr, flush=True)
                 return EXIT_INTERRUPTED
-        if config.eval_with_collect and stop.requested:
-            print(f"olbo: {stop.requested}: the final policy is not evaluated; --resume evaluates it",
-                  file=sys.stderr, flush=True)
-        elif config.eval_with_collect:
-            _write_final_eval(out / runlog.FINAL_EVAL_FILE, sweep, state, config.stages, failed, fused=fused)
-        if progress:
-            print(summary(out, runlog.read_metrics(metrics_path)), file=sys.stderr, flush=True)
+        _finish(run, state, failed)
     finally:
         bar.close()
         writer.close()
         if live is not None:
             live.close()
-        waited = ckpt.close()  # the last save completes before the process exits, whatever ends the loop
-        clock.close(close_wait_s=round(waited, 4))
+        waited = run.ckpt.close()  # the last save completes before the process exits, whatever ends the loop
+        run.clock.close(close_wait_s=round(waited, 4))
     return EXIT_OK
+
+
+def _finish(run: _Run, state, failed: set[int]) -> None:
+    """After the last stage: with ``eval_with_collect`` the final policy's evaluation (unless a stop was
+    requested), then the summary line."""
+    config, stop = run.sweep.config, run.stop
+    if config.eval_with_collect and stop.requested:
+        print(f"olbo: {stop.requested}: the final policy is not evaluated; --resume evaluates it",
+              file=sys.stderr, flush=True)
+    elif config.eval_with_collect:
+        _write_final_eval(run.out / runlog.FINAL_EVAL_FILE, run.sweep, state, config.stages, failed,
+                          fused=run.options.fused)
+    if run.options.progress:
+        print(summary(run.out, runlog.read_metrics(run.out / runlog.METRICS_FILE)), file=sys.stderr, flush=True)
 
 
 def summary(out: Path, rows: list[dict[str, Any]]) -> str:
