@@ -113,11 +113,26 @@ def _add_config_options(parser: argparse.ArgumentParser) -> None:
 
 
 def _build_parser() -> argparse.ArgumentParser:
-    from olbo_jax import config as cfg
     from olbo_jax import envs
 
     parser = _Parser(prog="olbo", description="OLBO and model-based RL baselines in JAX on MuJoCo MJX.")
     sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
+    _add_train_command(sub)
+    plot = sub.add_parser("plot", help="PNG learning curves of run folders: mean +- std over seeds against env steps")
+    plot.add_argument("dirs", nargs="+", type=Path, metavar="DIR")
+    plot.add_argument("--output", type=Path, default=None, help="the PNG (default: DIR/learning_curve.png of the first DIR)")
+    plot.add_argument("--metric", default="eval_return", help="the metric on the y axis (default: eval_return)")
+    _add_rollout_command(sub)
+    _add_policy_commands(sub, envs.ENGINES)
+    return parser
+
+
+def _add_train_command(sub) -> None:
+    """``olbo train``: the sweep's config (``--env``, ``--algo``, ``--preset``, one option per other config
+    field), the run folder, how to run it, and jax.distributed's processes."""
+    from olbo_jax import config as cfg
+    from olbo_jax import envs
+
     train = sub.add_parser(
         "train",
         help="train a sweep (seeds x hyperparameters) of one algorithm on one env",
@@ -159,10 +174,12 @@ def _build_parser() -> argparse.ArgumentParser:
     dist.add_argument("--num-processes", type=_positive_int, default=1, metavar="N")
     dist.add_argument("--process-id", type=_integer, default=0, metavar="I")
     _add_config_options(train)
-    plot = sub.add_parser("plot", help="PNG learning curves of run folders: mean +- std over seeds against env steps")
-    plot.add_argument("dirs", nargs="+", type=Path, metavar="DIR")
-    plot.add_argument("--output", type=Path, default=None, help="the PNG (default: DIR/learning_curve.png of the first DIR)")
-    plot.add_argument("--metric", default="eval_return", help="the metric on the y axis (default: eval_return)")
+
+
+def _add_rollout_command(sub) -> None:
+    """``olbo rollout``: vectorised real rollouts of random-init policies (no training)."""
+    from olbo_jax import envs
+
     demo = sub.add_parser(
         "rollout",
         help="vectorised real rollouts of random-init policies; prints returns and env steps/s",
@@ -175,8 +192,6 @@ def _build_parser() -> argparse.ArgumentParser:
     demo.add_argument("--seed", type=int, default=0)
     demo.add_argument("--physics", default="auto", metavar="{" + ",".join(envs.ENGINES) + "}",
                       help=_what("physics"))  # the formatter adds the default
-    _add_policy_commands(sub, envs.ENGINES)
-    return parser
 
 
 def _select_options(parser: argparse.ArgumentParser, *, many: bool) -> None:
