@@ -28,7 +28,7 @@ from typing import Any, Callable, NamedTuple
 import jax.numpy as jnp
 from flax import struct
 
-from olbo_jax import algorithms
+from olbo_jax import algorithms, engines
 from olbo_jax.norms import NORMS
 
 # the built-in algorithms (olbo_jax.algorithms; algorithms.names() lists any registered since)
@@ -113,12 +113,7 @@ class Config:
 
     env: str = _field("halfcheetah", "the task (olbo_jax.envs)")
     # make_config resolves auto, so config.json names the engine that ran
-    physics: str = _field(
-        "auto",
-        "the physics engine: warp (MJX's Warp implementation: CUDA GPUs, needs warp-lang, pip install "
-        '".[gpu]"), mujoco (C MuJoCo on host threads: the fast one on a CPU), jax (MJX\'s JAX implementation), '
-        "auto (warp on a CUDA GPU with warp-lang, else mujoco); config.json names the one that ran",
-    )
+    physics: str = _field(engines.AUTO, f"the physics engine: {engines.describe()}; config.json names the one that ran")
     algo: str = _field("l1-mb-trpo", "the algorithm")
     preset: str = _field("paper", "the preset, whose values stand wherever no option is given")
     seeds: tuple[int, ...] = _field((0,), "the seeds, each trained with every hyperparameter combination")
@@ -427,7 +422,6 @@ def help_text(name: str) -> str:
 def make_config(env: str, algo: str, preset: str = "paper", **overrides: Any) -> Config:
     """The resolved config: defaults, then the preset, then ``overrides``; validated."""
     from olbo_jax import envs  # late: the env registry imports MJX
-    from olbo_jax.envs import physics
 
     if env not in envs.names():
         raise ConfigError(f"unknown env {env!r}; known envs: {', '.join(envs.names())}")
@@ -444,8 +438,8 @@ def make_config(env: str, algo: str, preset: str = "paper", **overrides: Any) ->
         if name in values:
             values[name] = tuple(values[name])
     try:
-        values["physics"] = physics.resolve(values.get("physics", "auto"))
-    except physics.PhysicsUnavailable as err:
+        values["physics"] = engines.resolve(values.get("physics", engines.AUTO))
+    except engines.PhysicsUnavailable as err:
         raise ConfigError(str(err)) from None
     config = Config(env=env, algo=algo, preset=preset, **values)
     validate(config)

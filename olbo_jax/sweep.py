@@ -20,7 +20,7 @@ import jax
 import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
-from olbo_jax import envs, phases
+from olbo_jax import engines, envs, phases
 from olbo_jax.config import Config, HParams, stack_hparams, sweep_runs
 from olbo_jax.stage import Stage, TrainState, make_stage
 
@@ -31,9 +31,9 @@ def make_env(config: Config):
 
 
 def compiler_options(env) -> dict[str, Any] | None:
-    """XLA options for programs that step ``env``: Warp's kernels run as CUDA graphs of any size, as MJX's
-    own Warp benchmark compiles them (``xla_gpu_graph_min_graph_size`` 1)."""
-    return {"xla_gpu_graph_min_graph_size": 1} if getattr(env, "physics", None) == "warp" else None
+    """XLA options for programs that step ``env``: its physics engine's (:mod:`olbo_jax.engines`; Warp's
+    run its kernels as CUDA graphs of any size), ``None`` for an env without one."""
+    return engines.compiler_options(getattr(env, "physics", None))
 
 
 def devices_for(num_runs: int, devices: Sequence[jax.Device] | None = None) -> list[jax.Device]:

@@ -88,8 +88,9 @@ def test_help_gives_each_option_what_it_is_its_range_its_default_and_the_presets
 
 
 def test_config_imports_no_module_above_it():
-    """config sits below the modules that compute: importing it loads only the two registries of names beneath
-    it, olbo_jax.norms and olbo_jax.algorithms (make_config's env registry is imported when called)."""
+    """config sits below the modules that compute: importing it loads only the three registries of names
+    beneath it, olbo_jax.norms, olbo_jax.algorithms and olbo_jax.engines (make_config's env registry is
+    imported when called)."""
     code = "import sys, olbo_jax.config; print(sorted(m for m in sys.modules if m.startswith('olbo_jax')))"
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
-    assert out.strip() == "['olbo_jax', 'olbo_jax.algorithms', 'olbo_jax.config', 'olbo_jax.norms']"
+    assert out.strip() == "['olbo_jax', 'olbo_jax.algorithms', 'olbo_jax.config', 'olbo_jax.engines', 'olbo_jax.norms']"

@@ -16,8 +16,8 @@ import mujoco
 import numpy as np
 import pytest
 
-from olbo_jax import envs, rollout
-from olbo_jax.config import Config, ConfigError, make_config
+from olbo_jax import engines, envs, rollout, sweep
+from olbo_jax.config import Config, ConfigError, help_text, make_config
 from olbo_jax.envs import physics
 
 from conftest import compiled_env
@@ -164,6 +164,23 @@ def test_auto_resolves_to_an_engine_that_runs_here():
     saved = config.to_json()
     del saved["physics"]
     assert Config.from_json(saved).physics == "jax"
+
+
+def test_the_registry_is_the_one_list_of_engines():
+    """``--physics``'s choices, ``auto``'s pick, the help and the compiler options are read off
+    :mod:`olbo_jax.engines`, and every registered engine has its cases in this file."""
+    assert physics.ENGINES == envs.ENGINES == ("auto", *engines.names())
+    assert {p if isinstance(p, str) else p.values[0] for p in ENGINES} == set(engines.names())
+    assert all(f"{name} (" in help_text("physics") for name in physics.ENGINES)
+    assert physics.resolve("auto") == next(n for n in engines.names() if engines.get(n).unavailable() is None)
+    assert physics.warp_unavailable is engines.get("warp").unavailable
+    assert sweep.compiler_options(type("Env", (), {"physics": "warp"})()) == {"xla_gpu_graph_min_graph_size": 1}
+    assert sweep.compiler_options(type("Env", (), {"physics": "mujoco"})()) is None
+    assert sweep.compiler_options(object()) is None  # an env without an engine (tests' PointMass)
+    env, _, _ = _env("swimmer", "mujoco")
+    assert type(env.engine) is physics.MujocoEngine and env.physics == "mujoco"
+    with pytest.raises(physics.PhysicsUnavailable, match="resolve it first"):
+        physics.make_engine("auto", env.mj_model, n_frames=1, bodies=[])  # resolved before, never here
 
 
 @pytest.mark.skipif(WARP is None, reason="Warp runs here")

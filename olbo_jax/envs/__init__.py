@@ -1,8 +1,9 @@
 """Task registry: ``make(name, physics="auto", **overrides)`` returns a brax ``Env`` of a MuJoCo task.
 
-``physics`` picks the engine (:mod:`olbo_jax.envs.physics`): ``jax`` (MJX's JAX implementation), ``warp``
-(MJX's Warp implementation, CUDA GPUs), ``mujoco`` (C MuJoCo on host threads) or ``auto`` (Warp on a
-CUDA GPU with warp-lang, else C MuJoCo).
+``physics`` picks the engine, one of :data:`ENGINES` (the registry :mod:`olbo_jax.engines`; the engines
+themselves are :mod:`olbo_jax.envs.physics`): ``jax`` (MJX's JAX implementation), ``warp`` (MJX's Warp
+implementation, CUDA GPUs), ``mujoco`` (C MuJoCo on host threads) or ``auto`` (Warp on a CUDA GPU with
+warp-lang, else C MuJoCo).
 
 Every env also has ``reward(obs, action, next_obs)``, ``dt``, ``episode_length`` and ``mj_model``.
 Research code adds tasks with :func:`register`; a constructor takes keyword overrides and returns an env

@@ -29,6 +29,7 @@ import mujoco
 with contextlib.redirect_stdout(io.StringIO()):
     from brax.envs import base as brax_base
 
+from olbo_jax import engines
 from olbo_jax.envs import physics as physics_lib
 
 State = brax_base.State
@@ -45,8 +46,8 @@ class MjxEnv(brax_base.Env):
       n_frames: physics steps per env step; ``dt = n_frames * mj_model.opt.timestep``.
       episode_length: steps per episode; ``done`` is 1 at the last step (a time limit, not a failure).
       reset_noise_scale: standard deviation of the Gaussian noise added to ``qpos0`` and to zero ``qvel``.
-      physics: ``auto``, ``jax``, ``warp`` or ``mujoco`` (:func:`olbo_jax.envs.physics.resolve`); the
-        resolved name is ``self.physics``.
+      physics: ``auto`` or an engine of :data:`olbo_jax.engines.ENGINES`, resolved here once
+        (:func:`olbo_jax.engines.resolve`); the resolved name is ``self.physics``.
     """
 
     tracked_bodies: Sequence[str] = ()
@@ -67,7 +68,7 @@ class MjxEnv(brax_base.Env):
         if reset_noise_scale < 0:
             raise ValueError(f"reset_noise_scale must be >= 0, got {reset_noise_scale}")
         self.mj_model = mj_model
-        self.physics = physics_lib.resolve(physics)
+        self.physics = engines.resolve(physics)
         bodies = [mujoco.mj_name2id(mj_model, mujoco.mjtObj.mjOBJ_BODY, b) for b in self.tracked_bodies]
         self.engine = physics_lib.make_engine(self.physics, mj_model, n_frames=int(n_frames), bodies=bodies)
         self.n_frames = int(n_frames)
@@ -91,7 +92,7 @@ class MjxEnv(brax_base.Env):
 
     @property
     def backend(self) -> str:
-        """The physics engine: ``jax``, ``warp`` or ``mujoco``."""
+        """The physics engine, one of :func:`olbo_jax.engines.names`."""
         return self.physics
 
     @property

@@ -2,9 +2,11 @@
 
 A task (:mod:`olbo_jax.envs.locomotion`) reads its observation from a :class:`Kinematics` (``qpos``,
 ``qvel`` and the COM velocities of the bodies it names) and never from an engine's own data, so its
-observation and reward are written once for every engine. An engine is ``reset(qpos, qvel) -> (state,
-kin)`` and ``step(state, ctrl) -> (state, kin)``: ``n_frames`` physics steps, then the positions and
-velocities of the new state (rllab called ``forward`` after stepping).
+observation and reward are written once for every engine. An engine (:class:`olbo_jax.engines.Engine`)
+is ``reset(qpos, qvel) -> (state, kin)`` and ``step(state, ctrl) -> (state, kin)``: ``n_frames`` physics
+steps, then the positions and velocities of the new state (rllab called ``forward`` after stepping). Each
+is declared once in :mod:`olbo_jax.engines` (its name, availability, class and compiler options), which
+also resolves ``auto``.
 
 Unstable physics is seen alike on every engine. C MuJoCo checks ``qpos``, ``qvel`` and ``qacc`` at every
 physics step (``mj_checkPos``, ``mj_checkVel``, ``mj_checkAcc``: a NaN, an infinity or a magnitude over
@@ -26,9 +28,9 @@ mujoco   C MuJoCo (``mujoco.batch.Batch``) on host threads, through           CP
          ``jax.pure_callback``
 =======  ==================================================================  ============================
 
-``auto`` is ``warp`` where a CUDA device and warp-lang are present, else ``mujoco``: C MuJoCo outruns
-MJX's JAX implementation on every machine measured, a CPU's and a GPU machine's host threads alike
-(benchmarks/RESULTS.md).
+``auto`` is ``warp`` where a CUDA device and warp-lang are present, else ``mujoco`` (the registry's
+order): C MuJoCo outruns MJX's JAX implementation on every machine measured, a CPU's and a GPU machine's
+host threads alike (benchmarks/RESULTS.md).
 
 The ``warp`` and ``mujoco`` engines keep only the integration state (:class:`PhysicsState`) between env
 steps, and step every world of a call as one flat batch: :func:`per_world` gives them a batching rule
@@ -43,7 +45,6 @@ from __future__ import annotations
 import abc
 import contextlib
 import functools
-import importlib.util
 import io
 import threading
 from typing import Any, Callable, NamedTuple, Sequence
@@ -54,16 +55,13 @@ import mujoco
 import numpy as np
 from flax import struct
 
+from olbo_jax import engines
+# the registry's names, importable from here as before the registry
+from olbo_jax.engines import ENGINES, PhysicsUnavailable, resolve, warp_unavailable  # noqa: F401
+
 # mjx prints "Failed to import warp" to stdout when its optional Warp backend is absent
 with contextlib.redirect_stdout(io.StringIO()):
     from mujoco import mjx
-
-ENGINES = ("auto", "jax", "warp", "mujoco")
-
-
-class PhysicsUnavailable(ValueError):
-    """The engine asked for cannot run here (no warp-lang, no CUDA device); the message says why."""
-
 
 # MuJoCo's bound on a sane qpos, qvel or qacc entry (mjMAXVAL in mjmodel.h), and the warnings its checks raise
 MAX_VALUE = 1e10
@@ -101,36 +99,6 @@ class PhysicsState:
     act: jax.Array  # [na]
     qacc_warmstart: jax.Array  # [nv], the constraint solver's warm start
     time: jax.Array  # []
-
-
-# --- choosing an engine ---------------------------------------------------------------------------------
-
-
-def warp_unavailable() -> str | None:
-    """Why MJX's Warp implementation cannot run in this process, or ``None`` if it can."""
-    if importlib.util.find_spec("warp") is None:
-        return 'warp-lang is not installed (pip install "olbo_jax[gpu]")'
-    try:
-        cuda = jax.devices("cuda")
-    except RuntimeError:
-        cuda = []
-    if not cuda:
-        return "no CUDA device (MJX's Warp implementation runs on NVIDIA GPUs)"
-    return None
-
-
-def resolve(name: str) -> str:
-    """The concrete engine of ``name`` (``auto``: ``warp`` on a CUDA GPU with warp-lang, else ``mujoco``).
-
-    Raises :class:`PhysicsUnavailable` (one line) for an unknown name or ``warp`` where it cannot run.
-    """
-    if name not in ENGINES:
-        raise PhysicsUnavailable(f"physics: unknown engine {name!r}; known engines: {', '.join(ENGINES)}")
-    if name == "auto":
-        return "mujoco" if warp_unavailable() else "warp"
-    if name == "warp" and (why := warp_unavailable()):
-        raise PhysicsUnavailable(f"physics: warp cannot run here: {why}")
-    return name
 
 
 # --- the quantities every engine computes alike ---------------------------------------------------------
@@ -239,8 +207,6 @@ def per_world(flat_fn: Callable[..., tuple[jax.Array, ...]]) -> Callable[..., tu
 class JaxEngine:
     """MJX's JAX implementation; the env state is the whole ``mjx.Data`` (as brax's MJX pipeline keeps it)."""
 
-    name = "jax"
-
     def __init__(self, m: mujoco.MjModel, *, n_frames: int, bodies: Sequence[int]):
         # this process's first device: under jax.distributed, MJX's default (global device 0) may belong
         # to another host
@@ -281,8 +247,6 @@ class _FlatEngine(abc.ABC):
     com_vel, unstable)`` on ``[W, ...]`` arrays; ``nstep`` 0 only computes the kinematics of the given state.
     """
 
-    name: str
-
     def __init__(self, m: mujoco.MjModel, *, n_frames: int, bodies: Sequence[int]):
         self.mj_model = m
         self.n_frames = n_frames
@@ -320,8 +284,6 @@ class WarpEngine(_FlatEngine):
     (HalfCheetah's 4, as C MuJoCo does silently): its overflow warnings are switched off, and its contact
     and constraint buffers are sized by :func:`contact_bounds`, so that none can overflow.
     """
-
-    name = "warp"
 
     def __init__(self, m: mujoco.MjModel, *, n_frames: int, bodies: Sequence[int], impl: str = "warp"):
         super().__init__(m, n_frames=n_frames, bodies=bodies)
@@ -386,8 +348,6 @@ class MujocoEngine(_FlatEngine):
     world already (and printed its warning).
     """
 
-    name = "mujoco"
-
     def __init__(self, m: mujoco.MjModel, *, n_frames: int, bodies: Sequence[int], nthread: int = 0):
         super().__init__(m, n_frames=n_frames, bodies=bodies)
         self.nthread = nthread
@@ -433,8 +393,7 @@ class MujocoEngine(_FlatEngine):
         return jax.pure_callback(functools.partial(self._host, nstep), shapes, qpos, qvel, act, warm, time, ctrl)
 
 
-def make_engine(name: str, m: mujoco.MjModel, *, n_frames: int, bodies: Sequence[int]):
-    """The engine ``name`` (resolved by :func:`resolve`) for model ``m``, tracking ``bodies``' COM velocity."""
-    name = resolve(name)
-    cls = {"jax": JaxEngine, "warp": WarpEngine, "mujoco": MujocoEngine}[name]
-    return cls(m, n_frames=n_frames, bodies=bodies)
+def make_engine(name: str, m: mujoco.MjModel, *, n_frames: int, bodies: Sequence[int]) -> engines.Engine:
+    """The engine ``name`` (as :func:`resolve` returns it: no ``auto``) for model ``m``, tracking ``bodies``'
+    COM velocity."""
+    return engines.get(name).build(m, n_frames=n_frames, bodies=bodies)
