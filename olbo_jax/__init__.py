@@ -1,7 +1,8 @@
-"""olbo_jax: Optimistic Lower Bound Optimization (OLBO) and its baselines in JAX on MuJoCo MJX.
+"""olbo_jax: Optimistic Lower Bound Optimization (OLBO) and its baselines in JAX, on MuJoCo physics.
 
-Modules (one per concept of the paper): ``envs`` (the tasks), ``rollout`` (real MJX episodes with OU
-noise), ``buffer`` (FIFO replay), ``dynamics`` (the ensemble, the losses of section 4.1, ``fit``,
+Modules (one per concept of the paper): ``envs`` (the tasks), ``engines`` (the registry of their physics
+engines: MJX's Warp or JAX implementation, or C MuJoCo), ``rollout`` (real episodes, on any engine, with
+OU noise), ``buffer`` (FIFO replay), ``dynamics`` (the ensemble, the losses of section 4.1, ``fit``,
 ``imagine``), ``policy`` (Gaussian MLP, linear baseline, rllab's TRPO batch update), ``trpo`` (the
 natural-gradient step), ``augmented`` (the augmented policy of appendix E.1), ``mf_trpo``, ``algorithms``
 (the registry of algorithm specs), ``phases`` (the run's state and the stage's phases), ``olbo`` (OLBO's

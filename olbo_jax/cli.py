@@ -116,7 +116,7 @@ def _build_parser() -> argparse.ArgumentParser:
     from olbo_jax import config as cfg
     from olbo_jax import envs
 
-    parser = _Parser(prog="olbo", description="OLBO and model-based RL baselines in JAX on MuJoCo MJX.")
+    parser = _Parser(prog="olbo", description="OLBO and model-based RL baselines in JAX, on MuJoCo physics.")
     sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
     train = sub.add_parser(
         "train",

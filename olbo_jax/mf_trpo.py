@@ -1,4 +1,4 @@
-"""Model-free TRPO on real MJX episodes: the MF-TRPO reference curve of Figure 1.
+"""Model-free TRPO on real episodes (any physics engine): the MF-TRPO reference curve of Figure 1.
 
 One iteration (rllab's ``BatchPolopt.train`` loop body, with ``TRPO`` as the optimiser):
 

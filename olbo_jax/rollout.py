@@ -76,11 +76,11 @@ def _batched_like(key: jax.Array, tree: PyTree) -> PyTree:
     but with every leaf derived from ``key``.
 
     Why: a sweep vmaps the rollout over runs. A leaf of the scan's initial carry that does not depend on
-    the run (the OU state's zeros, the episode step counter, the parts of ``mjx.Data`` that ``reset``
-    leaves alone) is unbatched; it becomes batched after one step, and JAX's scan batching rule then
-    batches the whole body again under the new guess (its fixpoint over the carry). With MJX's step as
-    the body, that second pass is about a sixth of a collection's tracing (8.2M to 6.8M Python calls for
-    the smoke preset's). A leaf derived from the run's key is batched from the start: one pass.
+    the run (the OU state's zeros, the episode step counter, the parts of the JAX engine's ``mjx.Data``
+    that ``reset`` leaves alone) is unbatched; it becomes batched after one step, and JAX's scan batching
+    rule then batches the whole body again under the new guess (its fixpoint over the carry). With MJX's
+    JAX step as the body, that second pass is about a sixth of a collection's tracing (8.2M to 6.8M Python
+    calls for the smoke preset's). A leaf derived from the run's key is batched from the start: one pass.
     """
     zero = jax.random.uniform(key) * 0.0
     return jax.tree_util.tree_map(
