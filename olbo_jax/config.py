@@ -31,11 +31,9 @@ from flax import struct
 from olbo_jax import algorithms, engines
 from olbo_jax.norms import NORMS
 
-# the built-in algorithms (olbo_jax.algorithms; algorithms.names() lists any registered since)
+# the built-in algorithms (olbo_jax.algorithms; algorithms.names() lists any registered since); each
+# algorithm's model-loss norm is its spec's (AlgorithmSpec.model_norm, read by Config.model_losses)
 ALGOS = algorithms.names()
-# model-loss norm of each built-in algorithm with a fixed one (section 5: the three baselines differ only
-# here); ``mb-trpo`` takes its norms from ``Config.model_loss``, several of them in one program
-MODEL_NORM = {n: s.model_norm for n in ALGOS if (s := algorithms.get(n)).model_norm is not None}
 MODEL_LOSSES = NORMS  # the model loss norms, in the order HParams.model_loss indexes (olbo_jax.norms)
 
 # what each preset is for (``olbo train --help``). A preset is declared by its line here and its values
