@@ -41,8 +41,8 @@ MODEL_LOSSES = NORMS  # the model loss norms, in the order HParams.model_loss in
 PRESET_ABOUT = {
     "paper": "appendix E of the paper",
     # on 2 cores: the paper's algorithm and stage at a tenth of its sizes, episodes of 100 steps (the README's
-    # first command)
-    "quick": "a CPU run that learns in about two minutes",
+    # first command; how long it takes is in docs/usage.md, not in --help, where it would age)
+    "quick": "a CPU-sized run that visibly learns",
     "smoke": "tiny sizes, for tests",
 }
 PRESETS = tuple(PRESET_ABOUT)  # the first is Config's defaults
@@ -187,15 +187,14 @@ class Config:
                                             range=_POSITIVE, quick=20, smoke=4)
     olbo_policy_kl: bool = _field(
         False, "olbo: also enforce d_KL(pi, pi_k) <= kl-radius, eq. (4.3) (the paper drops it)")
-    # the measured reason is docs/experiments/olbo-block-cg.md (p = 0.034 for the claim with block CG; p = 0.002
-    # for it reversed with the shared CG, whose 10 iterations fit the 1.3M-parameter model's curvature). A
-    # config.json without the field ran with the shared CG, the default then (Config.from_json)
+    # why block CG is the default: docs/usage.md and docs/experiments/olbo-block-cg.md (the measured returns
+    # live there, not in --help, where they would age). A config.json without the field ran with the shared
+    # CG, the default then (Config.from_json)
     olbo_block_cg: bool = _field(
         True,
         "olbo's joint TRPO step solves its natural gradient by one CG per block (policy, model); false: by one "
-        "shared CG over pi~ = (pi, M) (rllab's TRPO on the augmented policy), which gives the model 99.97 % of "
-        "each step and reverses the paper's claim: at HalfCheetah's 720k steps OLBO ends at 160 +- 114 against "
-        "L1-MB-TRPO's 555 +- 124, with block CG at 746 +- 57",
+        "shared CG over pi~ = (pi, M) (rllab's TRPO on the augmented policy), whose iterations go to the "
+        "model's curvature and leave the policy almost none of the step (docs/usage.md)",
     )
     model_std_init: float = _field(0.1, "olbo: initial std of pi~'s model noise, in normalised-delta units",
                                    range=Range("> 0", lambda v: math.isfinite(v) and v > 0))

@@ -84,7 +84,16 @@ def test_help_gives_each_option_what_it_is_its_range_its_default_and_the_presets
             assert "default: " in text, name
         if f.metadata["range"] is not None:
             assert f"must be {f.metadata['range'].text}" in text, name
-    assert "reverses the paper's claim" in options["olbo_block_cg"].help  # the measured reason for the default
+    assert "docs/usage.md" in options["olbo_block_cg"].help  # where the measured reason for the default is
+
+
+def test_help_quotes_no_measured_result():
+    """Returns, p-values, shares and run times age in ``--help``; they live in docs/ (docs/usage.md, the
+    experiment reports) and benchmarks/RESULTS.md. A mean +- std, a p-value, a percentage or a duration is
+    one."""
+    result = re.compile(r"\d\s*\+-\s*\d|\bp = 0\.\d|\d\s*%|\b(seconds|minutes|hours)\b")
+    texts = {name: cfg.help_text(name) for name in FIELDS} | {f"preset {p}": a for p, a in cfg.PRESET_ABOUT.items()}
+    assert not {name: text for name, text in texts.items() if result.search(text)}
 
 
 def test_config_imports_no_module_above_it():
