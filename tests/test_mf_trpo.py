@@ -8,7 +8,7 @@ from olbo_jax import mf_trpo as mf
 from olbo_jax import policy as pol
 
 from conftest import compiled_env
-from fixtures import PointMass
+from point_mass import PointMass
 
 _iteration = jax.jit(mf.mf_trpo_iteration, static_argnames=("env", "config"))
 

@@ -12,7 +12,7 @@ from scipy import integrate, stats
 from olbo_jax import policy as pol
 from olbo_jax import rollout
 
-from fixtures import PointMass
+from point_mass import PointMass
 
 
 _init = jax.jit(pol.policy_init, static_argnums=(1, 2, 3))  # eager init is ~20 small compiles
