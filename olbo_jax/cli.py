@@ -115,7 +115,7 @@ def _add_config_options(parser: argparse.ArgumentParser) -> None:
 def _build_parser() -> argparse.ArgumentParser:
     from olbo_jax import envs
 
-    parser = _Parser(prog="olbo", description="OLBO and model-based RL baselines in JAX on MuJoCo MJX.")
+    parser = _Parser(prog="olbo", description="OLBO and model-based RL baselines in JAX, on MuJoCo physics.")
     sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
     _add_train_command(sub)
     plot = sub.add_parser("plot", help="PNG learning curves of run folders: mean +- std over seeds against env steps")

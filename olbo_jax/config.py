@@ -28,14 +28,12 @@ from typing import Any, Callable, NamedTuple
 import jax.numpy as jnp
 from flax import struct
 
-from olbo_jax import algorithms
+from olbo_jax import algorithms, engines
 from olbo_jax.dynamics.loss import NORMS
 
-# the built-in algorithms (olbo_jax.algorithms; algorithms.names() lists any registered since)
+# the built-in algorithms (olbo_jax.algorithms; algorithms.names() lists any registered since); each
+# algorithm's model-loss norm is its spec's (AlgorithmSpec.model_norm, read by Config.model_losses)
 ALGOS = algorithms.names()
-# model-loss norm of each built-in algorithm with a fixed one (section 5: the three baselines differ only
-# here); ``mb-trpo`` takes its norms from ``Config.model_loss``, several of them in one program
-MODEL_NORM = {n: s.model_norm for n in ALGOS if (s := algorithms.get(n)).model_norm is not None}
 MODEL_LOSSES = NORMS  # the model loss norms, in the order HParams.model_loss indexes (olbo_jax.dynamics.loss)
 
 # what each preset is for (``olbo train --help``). A preset is declared by its line here and its values
@@ -43,8 +41,8 @@ MODEL_LOSSES = NORMS  # the model loss norms, in the order HParams.model_loss in
 PRESET_ABOUT = {
     "paper": "appendix E of the paper",
     # on 2 cores: the paper's algorithm and stage at a tenth of its sizes, episodes of 100 steps (the README's
-    # first command)
-    "quick": "a CPU run that learns in about two minutes",
+    # first command; how long it takes is in docs/usage.md, not in --help, where it would age)
+    "quick": "a CPU-sized run that visibly learns",
     "smoke": "tiny sizes, for tests",
 }
 PRESETS = tuple(PRESET_ABOUT)  # the first is Config's defaults
@@ -113,12 +111,7 @@ class Config:
 
     env: str = _field("halfcheetah", "the task (olbo_jax.envs)")
     # make_config resolves auto, so config.json names the engine that ran
-    physics: str = _field(
-        "auto",
-        "the physics engine: warp (MJX's Warp implementation: CUDA GPUs, needs warp-lang, pip install "
-        '".[gpu]"), mujoco (C MuJoCo on host threads: the fast one on a CPU), jax (MJX\'s JAX implementation), '
-        "auto (warp on a CUDA GPU with warp-lang, else mujoco); config.json names the one that ran",
-    )
+    physics: str = _field(engines.AUTO, f"the physics engine: {engines.describe()}; config.json names the one that ran")
     algo: str = _field("l1-mb-trpo", "the algorithm")
     preset: str = _field("paper", "the preset, whose values stand wherever no option is given")
     seeds: tuple[int, ...] = _field((0,), "the seeds, each trained with every hyperparameter combination")
@@ -194,15 +187,14 @@ class Config:
                                             range=_POSITIVE, quick=20, smoke=4)
     olbo_policy_kl: bool = _field(
         False, "olbo: also enforce d_KL(pi, pi_k) <= kl-radius, eq. (4.3) (the paper drops it)")
-    # the measured reason is docs/experiments/olbo-block-cg.md (p = 0.034 for the claim with block CG; p = 0.002
-    # for it reversed with the shared CG, whose 10 iterations fit the 1.3M-parameter model's curvature). A
-    # config.json without the field ran with the shared CG, the default then (Config.from_json)
+    # why block CG is the default: docs/usage.md and docs/experiments/olbo-block-cg.md (the measured returns
+    # live there, not in --help, where they would age). A config.json without the field ran with the shared
+    # CG, the default then (Config.from_json)
     olbo_block_cg: bool = _field(
         True,
         "olbo's joint TRPO step solves its natural gradient by one CG per block (policy, model); false: by one "
-        "shared CG over pi~ = (pi, M) (rllab's TRPO on the augmented policy), which gives the model 99.97 % of "
-        "each step and reverses the paper's claim: at HalfCheetah's 720k steps OLBO ends at 160 +- 114 against "
-        "L1-MB-TRPO's 555 +- 124, with block CG at 746 +- 57",
+        "shared CG over pi~ = (pi, M) (rllab's TRPO on the augmented policy), whose iterations go to the "
+        "model's curvature and leave the policy almost none of the step (docs/usage.md)",
     )
     model_std_init: float = _field(0.1, "olbo: initial std of pi~'s model noise, in normalised-delta units",
                                    range=Range("> 0", lambda v: math.isfinite(v) and v > 0))
@@ -427,7 +419,6 @@ def help_text(name: str) -> str:
 def make_config(env: str, algo: str, preset: str = "paper", **overrides: Any) -> Config:
     """The resolved config: defaults, then the preset, then ``overrides``; validated."""
     from olbo_jax import envs  # late: the env registry imports MJX
-    from olbo_jax.envs import physics
 
     if env not in envs.names():
         raise ConfigError(f"unknown env {env!r}; known envs: {', '.join(envs.names())}")
@@ -444,8 +435,8 @@ def make_config(env: str, algo: str, preset: str = "paper", **overrides: Any) ->
         if name in values:
             values[name] = tuple(values[name])
     try:
-        values["physics"] = physics.resolve(values.get("physics", "auto"))
-    except physics.PhysicsUnavailable as err:
+        values["physics"] = engines.resolve(values.get("physics", engines.AUTO))
+    except engines.PhysicsUnavailable as err:
         raise ConfigError(str(err)) from None
     config = Config(env=env, algo=algo, preset=preset, **values)
     validate(config)

@@ -9,7 +9,7 @@ from olbo_jax import policy as pol
 from olbo_jax import stage
 
 from conftest import compiled_env
-from fixtures import PointMass
+from point_mass import PointMass
 
 
 def _mf_stage(env, episodes: int, episode_length: int, preset: str = "paper", **overrides):
