@@ -13,8 +13,8 @@ sweepable and every preset's value; :data:`SWEEPABLE`, :class:`HParams`, :func:`
 :func:`validate` and the command line's ``--help`` (:func:`help_text`) are read off those declarations.
 
 The ``paper`` preset is appendix E of the paper (E.3 architectures, E.4.1 data collection, E.4.2 model
-learning, E.4.3 TRPO) and is :class:`Config`'s defaults; ``quick`` is a CPU run that visibly learns in
-about two minutes; ``smoke`` shrinks every size so a CPU finishes a run, compile included, in about a
+learning, E.4.3 TRPO) and is :class:`Config`'s defaults; ``quick`` is a CPU run that visibly learns
+(docs/experiments/quickstart.md); ``smoke`` shrinks every size so a CPU finishes a run, compile included, in about a
 minute.
 """
 
@@ -116,7 +116,7 @@ class Config:
     preset: str = _field("paper", "the preset, whose values stand wherever no option is given")
     seeds: tuple[int, ...] = _field((0,), "the seeds, each trained with every hyperparameter combination")
     stages: int = _field(20, "stages of collecting, fitting the model and improving the policy (section 5)",
-                         range=_POSITIVE, quick=12, smoke=2)
+                         range=_POSITIVE, quick=48, smoke=2)
 
     # data collection (E.4.1)
     episodes_per_stage: int = _field(PerEnv(150, {"swimmer": 60}),
@@ -125,7 +125,7 @@ class Config:
     episode_length: int = _field(200, "steps of a real episode (E.4.1)", range=_POSITIVE, quick=100, smoke=20)
     buffer_stages: int = _field(5, "stages of data the FIFO replay buffer keeps (E.4.1)", range=_POSITIVE)
     eval_episodes: int = _field(10, "real episodes of the policy's mean action that evaluate it each stage",
-                                range=_POSITIVE, quick=5, smoke=2)
+                                range=_POSITIVE, quick=10, smoke=2)
     # one 200-step scan a stage fewer; row k's eval_env_steps = k * episodes_per_stage * episode_length
     eval_with_collect: bool = _field(
         False,
@@ -155,6 +155,9 @@ class Config:
 
     # policy and TRPO (E.3, E.4.3)
     policy_hidden: tuple[int, ...] = _field((32, 32), "the Gaussian policy's hidden layer sizes (E.3)", smoke=(16, 16))
+    policy_out_scale: float = _field(
+        1.0, "the policy's output layer starts at its Glorot weights times this (1: rllab's, E.3; 0.01 starts every "
+        "seed near the mean action 0)", range=_POSITIVE, quick=0.01)
     trpo_iters_per_stage: int = _field(100, "TRPO steps a stage takes on imagined data (E.4.3)", range=_POSITIVE,
                                        quick=20, smoke=3)
     trpo_batch_size: int = _field(4000, "imagined samples of a TRPO step (E.4.3)", range=_POSITIVE,

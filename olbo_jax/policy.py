@@ -44,6 +44,7 @@ class GaussianMLPPolicy:
 
     hidden: tuple[int, ...] = struct.field(pytree_node=False, default=(32, 32))
     init_std: float = struct.field(pytree_node=False, default=1.0)
+    out_scale: float = struct.field(pytree_node=False, default=1.0)
 
 
 class PolicyParams(NamedTuple):
@@ -71,7 +72,13 @@ class ObsNormaliser:
 
 
 def policy_init(key: jax.Array, obs_dim: int, act_dim: int, config: GaussianMLPPolicy = GaussianMLPPolicy()):
-    """Glorot-uniform weights, zero biases, ``log_std = log(init_std)`` (rllab's defaults)."""
+    """Glorot-uniform weights, zero biases, ``log_std = log(init_std)`` (rllab's defaults); the output
+    layer's weights times ``out_scale``.
+
+    ``out_scale = 1`` is rllab's policy. A small one (0.01, the gain Stable-Baselines3's and CleanRL's PPO
+    give their orthogonally initialised action layer) starts every seed near the mean action 0, so that what the seeds do at first
+    differs by what they learn rather than by their random initial weights; the ``quick`` preset uses it.
+    """
     sizes = (obs_dim, *config.hidden, act_dim)
     keys = jax.random.split(key, len(sizes) - 1)
     glorot = jax.nn.initializers.glorot_uniform()
@@ -79,6 +86,9 @@ def policy_init(key: jax.Array, obs_dim: int, act_dim: int, config: GaussianMLPP
         (glorot(k, (n_in, n_out), jnp.float32), jnp.zeros((n_out,), jnp.float32))
         for k, n_in, n_out in zip(keys, sizes[:-1], sizes[1:])
     )
+    if config.out_scale != 1.0:
+        w, b = layers[-1]
+        layers = (*layers[:-1], (w * config.out_scale, b))
     return PolicyParams(layers, jnp.full((act_dim,), math.log(config.init_std), jnp.float32))
 
 

@@ -131,7 +131,7 @@ def setup(config: Config, env) -> train_state.Setup:
         env=env,
         optimizer=trpo_lib.trpo(cg_iters=config.cg_iters, max_backtracks=config.max_backtracks,
                                 line_search=config.trpo_line_search),
-        policy_config=pol.GaussianMLPPolicy(hidden=config.policy_hidden),
+        policy_config=pol.GaussianMLPPolicy(hidden=config.policy_hidden, out_scale=config.policy_out_scale),
         dyn_config=dynamics_config(config, env) if spec.model else None,
         use_dg=config.uses_discrepancy,
         fit_steps=(

@@ -36,6 +36,24 @@ def test_default_architecture_is_two_tanh_layers_of_32():
     assert float(jnp.abs(params.layers[0][0]).max()) <= np.sqrt(6 / (9 + 32))
 
 
+def test_out_scale_shrinks_only_the_output_layer_and_starts_near_the_zero_action():
+    """``out_scale`` multiplies the output layer's Glorot weights, nothing else; at 0.01 the initial mean
+    action of every seed is within a hundredth of rllab's, so near 0."""
+    key, obs = jax.random.PRNGKey(3), jax.random.normal(jax.random.PRNGKey(4), (256, 17))
+    rllab = pol.policy_init(key, 17, 6)
+    small = pol.policy_init(key, 17, 6, pol.GaussianMLPPolicy(out_scale=0.01))
+    for (w, b), (w0, b0) in zip(small.layers[:-1], rllab.layers[:-1]):
+        np.testing.assert_array_equal(w, w0)
+        np.testing.assert_array_equal(b, b0)
+    np.testing.assert_allclose(small.layers[-1][0], 0.01 * rllab.layers[-1][0], rtol=1e-6)
+    np.testing.assert_array_equal(small.log_std, rllab.log_std)
+    norm = pol.normaliser_init(17)
+    mean0 = pol.policy_dist(rllab, norm, obs)[0]
+    mean = pol.policy_dist(small, norm, obs)[0]
+    np.testing.assert_allclose(mean, 0.01 * mean0, rtol=1e-5, atol=1e-7)  # the output layer is linear, its bias 0
+    assert float(jnp.abs(mean).max()) < 0.05 < float(jnp.abs(mean0).mean())  # near 0, where rllab's is not
+
+
 def test_policy_dist_is_a_tanh_mlp_with_normalised_inputs():
     params = _random_policy(jax.random.PRNGKey(1))
     norm = pol.ObsNormaliser(jnp.array([1.0, -2.0, 0.5]), jnp.array([2.0, 0.5, 1.0]), jnp.array(10.0))
