@@ -24,8 +24,13 @@ import subprocess
 import sys
 from pathlib import Path
 
+from benchmarks.common import table
+
 PRE_TRAINING = ("train_return", "model_holdout_loss_before", "model_train_loss", "model_holdout_loss")
 _SEEDS = ("0", "1", "2", "3")
+COLUMNS = (("layout", "{layout}"), ("bit-identical", "{bit_identical}"), ("counters equal", "{counters_equal}"),
+           ("stage 0 pre-training", "{pre_training:.1e}"), ("stage 0 other floats", "{stage0_other:.1e}"),
+           ("last stage", "{last_stage:.1e}"))
 
 
 def _train(out: Path, args: list[str], env: dict | None = None) -> list[dict]:
@@ -92,13 +97,8 @@ def main(argv: list[str] | None = None) -> None:
     if not a.no_jax:
         layouts["jax"] = _train(a.out / "jax", [*base[:-1], "jax", "--seeds", *_SEEDS])
     print(f"{a.env} {a.algo} smoke, {a.stages} stages, seeds 0-3, each against the sweep on one CPU device (mujoco)")
-    print("| layout | bit-identical | counters equal | stage 0 pre-training | stage 0 other floats | last stage |")
-    print("|---|---|---|---|---|---|")
-    results = {}
-    for name, rows in layouts.items():
-        c = results[name] = compare(rows, ref)
-        print(f"| {name} | {c['bit_identical']} | {c['counters_equal']} | {c['pre_training']:.1e} | "
-              f"{c['stage0_other']:.1e} | {c['last_stage']:.1e} |")
+    results = {name: compare(rows, ref) for name, rows in layouts.items()}
+    print(table([{"layout": name, **c} for name, c in results.items()], COLUMNS))
     (a.out / "agreement.json").write_text(json.dumps(results, indent=1))
 
 

@@ -32,14 +32,14 @@ from __future__ import annotations
 
 import argparse
 import functools
-import json
 import math
-import time
 from pathlib import Path
 
 import jax
 import jax.numpy as jnp
 import numpy as np
+
+from benchmarks.common import Recorder, table
 
 
 def _device_put_replicated(x, devices):
@@ -77,37 +77,17 @@ def _unpmap_plain(tree):
 sac._unpmap = _unpmap_plain
 
 FULL = dict(
-    num_timesteps=200_000,
-    episode_length=1000,
-    num_evals=20,
-    reward_scaling=1.0,
-    normalize_observations=True,
-    action_repeat=1,
-    discounting=0.99,
-    learning_rate=6e-4,
-    num_envs=128,
-    num_eval_envs=128,
-    batch_size=512,
-    grad_updates_per_step=64,
-    max_devices_per_host=1,
-    max_replay_size=1_048_576,
-    min_replay_size=8192,
-    hidden_layer_sizes=(256, 256),
+    num_timesteps=200_000, episode_length=1000, num_evals=20, action_repeat=1, max_devices_per_host=1,
+    discounting=0.99, reward_scaling=1.0,  # the usual HalfCheetah choices; the rest is SAC Hopper's shape
+    learning_rate=6e-4, num_envs=128, num_eval_envs=128, batch_size=512, grad_updates_per_step=64,
+    max_replay_size=1_048_576, min_replay_size=8192, normalize_observations=True, hidden_layer_sizes=(256, 256),
 )
 
-# a CPU-sized run, nearly all of it compiling MJX inside brax's programs (reset, eval unroll, training epoch); min_replay_size 0 leaves the prefill scan empty, which saves compiling MJX once more
+# a CPU-sized run, nearly all of it compiling MJX inside brax's programs (reset, eval unroll, training epoch);
+# min_replay_size 0 leaves the prefill scan empty, which saves compiling MJX once more
 SMALL = dict(
-    FULL,
-    num_timesteps=512,
-    episode_length=50,
-    num_evals=3,
-    num_envs=8,
-    num_eval_envs=4,
-    batch_size=32,
-    grad_updates_per_step=2,
-    max_replay_size=1024,
-    min_replay_size=0,
-    hidden_layer_sizes=(32, 32),
+    FULL, num_timesteps=512, episode_length=50, num_evals=3, num_envs=8, num_eval_envs=4, batch_size=32,
+    grad_updates_per_step=2, max_replay_size=1024, min_replay_size=0, hidden_layer_sizes=(32, 32),
 )
 
 
@@ -171,42 +151,26 @@ def run(out: Path, cfg: dict, seed: int, concurrent: int = 1, stop_after: int | 
     stop hook; its ``progress_fn`` is called on the host between epochs, so an exception raised there ends
     the loop with every row already written.
     """
-    out.mkdir(parents=True, exist_ok=True)
-    path = out / "sac.jsonl"
-    path.write_text("")
     card = jax.devices()[0].device_kind
-    rows: list[dict] = []
-    start = time.perf_counter()
+    rec = Recorder(out / "sac.jsonl", fresh=True, echo=lambda r: (
+        f"  env_steps {r['env_steps']:>8d}  eval_return {r['eval_return']:9.2f}  {r['wall_s']:8.1f} s"))
 
     def on_eval(env_steps, metrics):
-        row = dict(
-            env_steps=int(env_steps),
-            eval_return=float(metrics["eval/episode_reward"]),
-            wall_s=round(time.perf_counter() - start, 3),
-            card=card,
-            seed=seed,
-            concurrent=concurrent,
-            episode_length=cfg["episode_length"],
-        )
-        rows.append(row)
-        with path.open("a") as f:
-            f.write(json.dumps(row) + "\n")
-        print(f"  env_steps {row['env_steps']:>8d}  eval_return {row['eval_return']:9.2f}  {row['wall_s']:8.1f} s", flush=True)
+        row = rec.write(dict(env_steps=int(env_steps), eval_return=float(metrics["eval/episode_reward"]),
+                             wall_s=round(rec.seconds(), 3), card=card, seed=seed, concurrent=concurrent,
+                             episode_length=cfg["episode_length"]))
         if stop_after is not None and row["env_steps"] >= stop_after:
             raise _Stop
 
     try:
         train(cfg, seed, on_eval)
     except _Stop:
-        print(f"  stopped after the evaluation at {rows[-1]['env_steps']} env steps (--stop-after {stop_after})", flush=True)
-    return rows
+        print(f"  stopped after the evaluation at {rec.rows[-1]['env_steps']} env steps (--stop-after {stop_after})", flush=True)
+    return rec.rows
 
 
 def print_table(rows: list[dict]) -> None:
-    print("\n| env_steps | eval_return | wall_s |")
-    print("|---|---|---|")
-    for r in rows:
-        print(f"| {r['env_steps']} | {r['eval_return']:.1f} | {r['wall_s']:.1f} |")
+    print("\n" + table(rows, (("env_steps", "{env_steps}"), ("eval_return", "{eval_return:.1f}"), ("wall_s", "{wall_s:.1f}"))))
 
 
 def main(argv=None) -> list[dict]:

@@ -11,11 +11,12 @@ program compiles cold.
 from __future__ import annotations
 
 import argparse
-import json
-import time
+from pathlib import Path
 
 import jax
 import jax.numpy as jnp
+
+from benchmarks.common import Recorder, time_calls
 
 
 def main(argv=None) -> dict:
@@ -24,6 +25,7 @@ def main(argv=None) -> dict:
     p.add_argument("--algo", default="l1-mb-trpo")
     p.add_argument("--preset", default="paper")
     p.add_argument("--eval-with-collect", action="store_true")
+    p.add_argument("--out", type=Path, default=None, help="also append the row to DIR/compile_phases.jsonl")
     args = p.parse_args(argv)
     jax.config.update("jax_enable_compilation_cache", False)
     from olbo_jax import config as cfg
@@ -35,13 +37,14 @@ def main(argv=None) -> dict:
     state = sweep.init()
     row = {"env": args.env, "algo": args.algo, "preset": args.preset, "eval_with_collect": args.eval_with_collect,
            "device": jax.devices()[0].device_kind}
+
+    def lower_and_compile(name: str):
+        return sweep.program(name).lower(state, sweep.hparams, jnp.int32(0)).compile()
+
     for name in sweep.stage.phase_names:
-        t0 = time.perf_counter()
-        sweep.program(name).lower(state, sweep.hparams, jnp.int32(0)).compile()
-        row[f"compile_{name}_s"] = round(time.perf_counter() - t0, 1)
+        row[f"compile_{name}_s"] = round(time_calls(lower_and_compile, name, repeats=0).first_s, 1)
     row["compile_s"] = round(sum(v for k, v in row.items() if k.startswith("compile_") and k != "compile_s"), 1)
-    print(json.dumps(row))
-    return row
+    return Recorder(args.out and args.out / "compile_phases.jsonl").write(row)
 
 
 if __name__ == "__main__":

@@ -2,6 +2,7 @@
 
     python -m benchmarks.dynamics_throughput                 # paper sizes (E.3, E.4.2): GPU
     python -m benchmarks.dynamics_throughput --small         # a CPU-sized run
+    python -m benchmarks.dynamics_throughput --small --out DIR   # and the rows into DIR/dynamics_throughput.jsonl
 
 Imagine: ``dynamics.imagine`` (``B`` trajectories of ``T`` steps, all ``E`` members evaluated each step and
 one picked per trajectory, a tanh-linear policy, a closed-form reward) against a raw ``lax.scan`` of a plain
@@ -19,17 +20,18 @@ Both sides run in the same process after a warm-up call that compiles; each time
 from __future__ import annotations
 
 import argparse
+from pathlib import Path
 
 import jax
-
-from benchmarks.timing import median_time
 import jax.numpy as jnp
 
+from benchmarks.common import Recorder, device_line, table, time_calls
 from olbo_jax import buffer, dynamics
 from olbo_jax.rollout import Transition
 
-
-_time = median_time
+COLUMNS = (("what", "{what}"), ("unit", "{unit}"), ("raw jnp", "{raw:,.0f}"), ("olbo_jax", "{ours:,.0f}"),
+           ("ratio (ours/raw)", lambda r: f"{r['ours'] / r['raw']:.2f}"),
+           ("raw ms", lambda r: f"{1e3 * r['t_raw']:.2f}"), ("ours ms", lambda r: f"{1e3 * r['t_ours']:.2f}"))
 
 
 def _policy(k_mat, obs, key):
@@ -114,12 +116,14 @@ def main(argv=None) -> list[dict]:
     p.add_argument("--batch", type=int, default=512)
     p.add_argument("--repeats", type=int, default=5)
     p.add_argument("--small", action="store_true", help="CPU sizes: hidden 200, 256 trajectories of 50 steps")
+    p.add_argument("--out", type=Path, default=None, help="also append the rows to DIR/dynamics_throughput.jsonl")
     args = p.parse_args(argv)
     if args.small:
         args.hidden, args.trajectories, args.horizon = [200, 200], [256], 50
         args.capacity, args.fit_steps, args.batch, args.repeats = 6000, 50, 256, 3
-    dev = jax.devices()[0]
-    print(f"device: {dev.device_kind} ({jax.default_backend()}), jax {jax.__version__}", flush=True)
+    print(device_line(), flush=True)
+    rec = Recorder(args.out and args.out / "dynamics_throughput.jsonl",
+                   echo=lambda r: f"  {r['what']}: raw {1e3 * r['t_raw']:.2f} ms, ours {1e3 * r['t_ours']:.2f} ms")
     config = dynamics.DynamicsConfig(
         obs_size=args.obs, action_size=args.act, ensemble_size=args.ensemble, hidden=tuple(args.hidden),
         batch_size=args.batch,
@@ -130,7 +134,6 @@ def main(argv=None) -> list[dict]:
     buf = buffer.add(buffer.init(jax.tree_util.tree_map(lambda x: x[0], data), args.capacity), data)
     nrm = dynamics.normaliser_from_data(data, jnp.ones((args.capacity,), bool))
     k_mat = 0.1 * jax.random.normal(key, (args.obs, args.act))
-    rows = []
 
     ours_im = jax.jit(
         lambda params, nrm, k_mat, start, key: dynamics.imagine(
@@ -141,33 +144,25 @@ def main(argv=None) -> list[dict]:
     for b in args.trajectories:
         start = dynamics.sample_start_obs(buf, key, b)
         a = (state.params, nrm, k_mat, start, key)
-        t_raw, t_ours = _time(raw_im, *a, repeats=args.repeats), _time(ours_im, *a, repeats=args.repeats)
+        t_raw, t_ours = (time_calls(f, *a, repeats=args.repeats).median_s for f in (raw_im, ours_im))
         n = b * args.horizon
-        what = f"imagine {b} x {args.horizon}"
-        rows.append(dict(what=what, unit="model steps/s", raw=n / t_raw, ours=n / t_ours, t_raw=t_raw,
-                         t_ours=t_ours))  # fmt: skip
-        print(f"  imagine B={b}: raw {1e3 * t_raw:.2f} ms, ours {1e3 * t_ours:.2f} ms", flush=True)
+        rec.write(dict(what=f"imagine {b} x {args.horizon}", unit="model steps/s", raw=n / t_raw, ours=n / t_ours,
+                       t_raw=t_raw, t_ours=t_ours))
 
     ours_fit = jax.jit(
         lambda s, b, k: dynamics.make_fit(config, args.fit_steps)(s, b, k, dynamics.FitHParams())[0]
     )
     raw_fit = jax.jit(lambda p, d, k: _raw_fit(p, d, k, args.fit_steps, args.batch))
-    t_raw = _time(raw_fit, state.params, data, key, repeats=args.repeats)
-    t_ours = _time(ours_fit, state, buf, key, repeats=args.repeats)
-    what, steps = f"fit {args.fit_steps} steps, E={args.ensemble} x {args.batch}", args.fit_steps
-    rows.append(dict(what=what, unit="grad steps/s", raw=steps / t_raw, ours=steps / t_ours, t_raw=t_raw,
-                     t_ours=t_ours))  # fmt: skip
-    print(f"  fit: raw {1e3 * t_raw:.1f} ms, ours {1e3 * t_ours:.1f} ms", flush=True)
+    t_raw = time_calls(raw_fit, state.params, data, key, repeats=args.repeats).median_s
+    t_ours = time_calls(ours_fit, state, buf, key, repeats=args.repeats).median_s
+    steps = args.fit_steps
+    rec.write(dict(what=f"fit {steps} steps, E={args.ensemble} x {args.batch}", unit="grad steps/s", raw=steps / t_raw,
+                   ours=steps / t_ours, t_raw=t_raw, t_ours=t_ours))
 
     hid = "x".join(map(str, args.hidden))
     print(f"\nE={args.ensemble}, [{args.obs}+{args.act}] -> {hid} -> {args.obs}, buffer {args.capacity}")
-    print("| what | unit | raw jnp | olbo_jax | ratio (ours/raw) | raw ms | ours ms |")
-    print("|---|---|---|---|---|---|---|")
-    for r in rows:
-        cells = [r["what"], r["unit"], f"{r['raw']:,.0f}", f"{r['ours']:,.0f}", f"{r['ours'] / r['raw']:.2f}"]
-        cells += [f"{1e3 * r['t_raw']:.2f}", f"{1e3 * r['t_ours']:.2f}"]
-        print("| " + " | ".join(cells) + " |")
-    return rows
+    print(table(rec.rows, COLUMNS))
+    return rec.rows
 
 
 if __name__ == "__main__":

@@ -28,49 +28,21 @@ from __future__ import annotations
 import argparse
 import contextlib
 import json
+import math
 import os
 import shutil
-import statistics
-import subprocess
 import sys
-import time
 from pathlib import Path
+
+from benchmarks.common import Recorder, device_fields, time_calls, time_command
+from benchmarks.stage_profile import time_stages, timing_sweep
 
 # the options that cut a TRPO step's loop trips; each may change last bits, so none is a default
 FLOOR = {"imagine_unroll": 10, "trpo_fused_gae": True, "trpo_line_search": "batched"}
 SMALL_FLOOR = {"imagine_unroll": 4, "trpo_fused_gae": True, "trpo_line_search": "batched"}
-# rough H100 seconds of each row (compile included), for --budget; a --small run skips nothing
+# rough H100 seconds of each row (compile included), for --budget: a row is skipped when less is left;
+# a --small run skips nothing
 COST = {"run200k": 90, "stage": 40, "trpo_step": 40, "olbo": 100, "sweep8": 45, "sweep32": 60, "jax": 80}
-
-
-class Recorder:
-    """Appends each row to ``out/floor.jsonl`` at once and prints it; skips rows past ``budget``."""
-
-    def __init__(self, out: Path, budget: float, small: bool):
-        self.path, self.budget, self.small, self.t0 = out / "floor.jsonl", budget, small, time.time()
-        out.mkdir(parents=True, exist_ok=True)
-        self.head: dict = {}
-
-    def fits(self, cost_key: str) -> bool:
-        return self.small or time.time() - self.t0 + COST[cost_key] <= self.budget
-
-    def write(self, row: dict) -> dict:
-        row = {**self.head, "elapsed_s": round(time.time() - self.t0, 1), **row}
-        print(json.dumps(row), flush=True)
-        with open(self.path, "a") as f:
-            f.write(json.dumps(row) + "\n")
-        return row
-
-    def attempt(self, cost_key: str, kind: str, fn, *args, **kwargs):
-        """``fn``'s row (recorded), or an ``error`` / ``skipped`` row: one failing row loses no other."""
-        if not self.fits(cost_key):
-            self.write({"kind": kind, "skipped": f"budget: {self.budget:.0f} s", **kwargs.get("tag", {})})
-            return None
-        try:
-            return fn(*args, **{k: v for k, v in kwargs.items() if k != "tag"})
-        except Exception as err:  # noqa: BLE001
-            self.write({"kind": kind, "error": repr(err)[:800], **kwargs.get("tag", {})})
-            return None
 
 
 def run200k(rec: Recorder, physics: str, small: bool) -> None:
@@ -81,13 +53,10 @@ def run200k(rec: Recorder, physics: str, small: bool) -> None:
     for cache_state in ("cold", "warm"):
         out = root / f"run200k-{cache_state}"
         shutil.rmtree(out, ignore_errors=True)
-        cmd = [sys.executable, "-m", "olbo_jax", "train", *size, "--algo", "l1-mb-trpo", "--physics", physics,
-               "--no-progress", "--compile-cache", str(cache), "--out", str(out)]
-        t0 = time.time()
-        proc = subprocess.run(cmd, capture_output=True, text=True, timeout=400)
-        wall = time.time() - t0
-        rec.write({"kind": "run200k", "cache": cache_state, "rc": proc.returncode, "wall_s": round(wall, 2),
-                   **run_split(out), **({"stderr": proc.stderr[-1500:]} if proc.returncode else {})})
+        ran = time_command([sys.executable, "-m", "olbo_jax", "train", *size, "--algo", "l1-mb-trpo", "--physics",
+                            physics, "--no-progress", "--compile-cache", str(cache), "--out", str(out)], timeout=400)
+        rec.write({"kind": "run200k", "cache": cache_state, "rc": ran.returncode, "wall_s": round(ran.wall_s, 2),
+                   **run_split(out), **({"stderr": ran.stderr[-1500:]} if ran.returncode else {})})
 
 
 def run_split(out: Path) -> dict:
@@ -109,35 +78,16 @@ def run_split(out: Path) -> dict:
             "startup_plus_checkpoints_s": round(start["state"] + saves, 3)}
 
 
-def make_sweep(env: str, algo: str, preset: str, physics: str, seeds: int = 1, **overrides):
-    from benchmarks.stage_profile import timing_overrides
-    from olbo_jax import config as cfg
-    from olbo_jax.sweep import Sweep
-
-    config = cfg.make_config(env, algo, preset, seeds=tuple(range(seeds)), stages=2, physics=physics,
-                             **{**timing_overrides(algo), **overrides})
-    return Sweep(config)
-
-
 def stage_rows(rec: Recorder, label: str, env: str, algo: str, preset: str, physics: str, seeds: int = 1, **overrides):
     """First and steady stage by phase; returns the steady state (for the TRPO step rows)."""
-    import jax
-    import numpy as np
-
-    sweep = make_sweep(env, algo, preset, physics, seeds, **overrides)
-    state = sweep.init()
-    jax.block_until_ready(state)
-    state, _, first = sweep.run_stage(state)
-    state, metrics, steady = sweep.run_stage(state)
+    t = time_stages(env, algo, preset, seeds, physics=physics, **overrides)
     row = {"kind": "stage", "label": label, "env": env, "algo": algo, "preset": preset, "physics": physics,
-           "seeds": seeds, "overrides": overrides, "first": _rounded(first), "steady": _rounded(steady),
-           "compile_s": round(first["time_stage"] - steady["time_stage"], 2),
-           "eval_return": [round(float(x), 2) for x in np.atleast_1d(metrics["eval_return"])]}
+           "seeds": seeds, "overrides": overrides, "first": _rounded(t.first), "steady": _rounded(t.steady),
+           "compile_s": round(t.compile_s, 2), "eval_return": t.eval_returns()}
     if algo == "olbo":
-        c = sweep.config
-        row["joint_step_ms"] = round(1e3 * steady["time_policy"] / c.olbo_trpo_iters_per_stage, 3)
+        row["joint_step_ms"] = round(1e3 * t.steady["time_policy"] / t.sweep.config.olbo_trpo_iters_per_stage, 3)
     rec.write(row)
-    return sweep, state
+    return t.sweep, t.state
 
 
 def _rounded(times: dict) -> dict:
@@ -191,21 +141,14 @@ def trpo_step_rows(rec: Recorder, state, env: str, preset: str, physics: str, fl
 
     for label, overrides, ctx in (("before", {}, before_step), ("default", {}, contextlib.nullcontext),
                                   ("floor", floor, contextlib.nullcontext)):
-        sweep = make_sweep(env, "l1-mb-trpo", preset, physics, **overrides)
+        sweep = timing_sweep(env, "l1-mb-trpo", preset, physics=physics, **overrides)
         stage = jax.device_get(state.stage[0])
         with ctx():  # the program is traced at its first call
-            t0 = time.perf_counter()
-            state, _ = sweep.run_phase("policy", state, stage)
-            first = time.perf_counter() - t0
-        times = []
-        for _ in range(repeats):
-            t0 = time.perf_counter()
-            state, _ = sweep.run_phase("policy", state, stage)
-            times.append(time.perf_counter() - t0)
-        steps = sweep.config.trpo_iters_per_stage
+            t = time_calls(lambda s: sweep.run_phase("policy", s, stage)[0], state, repeats=repeats, chain=True)
+        state, steps = t.out, sweep.config.trpo_iters_per_stage
         rec.write({"kind": "trpo_step", "label": label, "env": env, "overrides": overrides, "steps": steps,
-                   "first_s": round(first, 3), "phase_s": round(statistics.median(times), 4),
-                   "step_ms": round(1e3 * statistics.median(times) / steps, 3), "repeats": repeats})
+                   "first_s": round(t.first_s, 3), "phase_s": round(t.median_s, 4),
+                   "step_ms": round(1e3 * t.median_s / steps, 3), "repeats": repeats})
     return state
 
 
@@ -218,44 +161,36 @@ def main(argv=None) -> None:
                    help="seconds: a row that would end past this is skipped (GPU estimates; not with --small)")
     p.add_argument("--skip", nargs="*", default=[], help="rows to leave out: run200k stage trpo olbo sweep jax")
     args = p.parse_args(argv)
-    rec = Recorder(args.out, args.budget, args.small)
+    rec = Recorder(args.out / "floor.jsonl", elapsed=True, budget=math.inf if args.small else args.budget)
     preset, floor = ("smoke", SMALL_FLOOR) if args.small else ("paper", FLOOR)
-    if "run200k" not in args.skip and rec.fits("run200k"):
-        rec.attempt("run200k", "run200k", run200k, rec, args.physics, args.small)
-    import jax  # the GPU is this process's from here
-
-    dev = jax.devices()[0]
-    rec.head = {"device": dev.device_kind, "platform": dev.platform, "jax": jax.__version__}
+    if "run200k" not in args.skip:
+        rec.attempt(run200k, rec, args.physics, args.small, need=COST["run200k"], tag={"kind": "run200k"})
+    rec.head = device_fields()  # the GPU is this process's from here
     rows(rec, args, preset, floor)
 
 
 def rows(rec: Recorder, args, preset: str, floor: dict) -> None:
-    phys, skip, seeds = args.physics, set(args.skip), (2, 3) if args.small else (8, 32)
-    done = None
-    if "stage" not in skip:
-        done = rec.attempt("stage", "stage", stage_rows, rec, "l1-floor", "halfcheetah", "l1-mb-trpo", preset, phys,
-                           tag={"label": "l1-floor"}, **floor)
+    """The ``stage`` and ``trpo_step`` rows in order, less those ``--skip`` names."""
+    skip = set(args.skip)
+
+    def stage(group: str, cost: str, label: str, env: str = "halfcheetah", algo: str = "l1-mb-trpo",
+              physics: str = args.physics, seeds: int = 1, **overrides):
+        if group in skip:
+            return None
+        return rec.attempt(stage_rows, rec, label, env, algo, preset, physics, seeds, **overrides,
+                           need=COST[cost], tag={"kind": "stage", "label": label})
+
+    done = stage("stage", "stage", "l1-floor", **floor)
     if "trpo" not in skip and done is not None:
-        rec.attempt("trpo_step", "trpo_step", trpo_step_rows, rec, done[1], "halfcheetah", preset, phys, floor,
-                    1 if args.small else 3)
-    if "stage" not in skip:
-        rec.attempt("stage", "stage", stage_rows, rec, "l1-default", "halfcheetah", "l1-mb-trpo", preset, phys,
-                    tag={"label": "l1-default"})
-        rec.attempt("stage", "stage", stage_rows, rec, "swimmer-floor", "swimmer", "l1-mb-trpo", preset, phys,
-                    tag={"label": "swimmer-floor"}, **floor)
-    if "olbo" not in skip:
-        rec.attempt("olbo", "stage", stage_rows, rec, "olbo-floor", "halfcheetah", "olbo", preset, phys,
-                    tag={"label": "olbo-floor"}, **floor)
-    if "sweep" not in skip:
-        for n, key in zip(seeds, ("sweep8", "sweep32")):
-            rec.attempt(key, "stage", stage_rows, rec, f"sweep-{n}", "halfcheetah", "l1-mb-trpo", preset, phys, n,
-                        tag={"label": f"sweep-{n}"}, **floor)
-    if "jax" not in skip:
-        rec.attempt("jax", "stage", stage_rows, rec, "l1-jax-engine", "halfcheetah", "l1-mb-trpo", preset, "jax",
-                    tag={"label": "l1-jax-engine"})
-    if "stage" not in skip:
-        rec.attempt("stage", "stage", stage_rows, rec, "swimmer-default", "swimmer", "l1-mb-trpo", preset, phys,
-                    tag={"label": "swimmer-default"})
+        rec.attempt(trpo_step_rows, rec, done[1], "halfcheetah", preset, args.physics, floor, 1 if args.small else 3,
+                    need=COST["trpo_step"], tag={"kind": "trpo_step"})
+    stage("stage", "stage", "l1-default")
+    stage("stage", "stage", "swimmer-floor", "swimmer", **floor)
+    stage("olbo", "olbo", "olbo-floor", algo="olbo", **floor)
+    for n, cost in zip((2, 3) if args.small else (8, 32), ("sweep8", "sweep32")):
+        stage("sweep", cost, f"sweep-{n}", seeds=n, **floor)
+    stage("jax", "jax", "l1-jax-engine", physics="jax")
+    stage("stage", "stage", "swimmer-default", "swimmer")
 
 
 if __name__ == "__main__":

@@ -3,6 +3,7 @@
     python -m benchmarks.joint_step              # HalfCheetah's sizes (E.4): 5 x (23 -> 500 -> 500 -> 17), 4000 samples
     python -m benchmarks.joint_step --small      # a CPU smoke run: hidden 64, 1000 samples
     python -m benchmarks.joint_step --profile    # and a profiler trace of each: kernels and busy time a step
+    python -m benchmarks.joint_step --out DIR    # and the rows into DIR/joint_step.jsonl
 
 One synthetic case (an untrained policy and ensemble, identity normalisers, a batch of ``pi~``'s own
 rollouts of ``--horizon`` steps from ``N(0, I)`` starts, advantages from a quadratic reward), then, in one
@@ -28,12 +29,13 @@ GPU), their summed time (``busy_ms``), the busy fraction of the traced wall time
 from __future__ import annotations
 
 import argparse
-import json
+from pathlib import Path
+
 import jax
 import jax.numpy as jnp
 from jax.scipy.sparse.linalg import cg
 
-from benchmarks.timing import median_time
+from benchmarks.common import Recorder, time_calls
 from olbo_jax import augmented as aug
 from olbo_jax import dynamics
 from olbo_jax import policy as pol
@@ -177,17 +179,14 @@ def profile_step(compiled, case, calls: int = 3) -> dict:
     """A profiler trace of ``calls`` calls of a compiled step: per step, its ops, busy ms, busy fraction, top ops."""
     import glob
     import tempfile
-    import time
 
     from benchmarks.stage_profile import summarize
 
     jax.block_until_ready(compiled(*case))
     with tempfile.TemporaryDirectory() as trace_dir:
         with jax.profiler.trace(trace_dir):
-            t0 = time.perf_counter()
-            for _ in range(calls):
-                jax.block_until_ready(compiled(*case))
-            wall = time.perf_counter() - t0
+            t = time_calls(compiled, *case, repeats=calls - 1)
+        wall = t.first_s + sum(t.times)
         (path,) = glob.glob(f"{trace_dir}/**/*.xplane.pb", recursive=True)
         summary = summarize(path, top=5)
     return {"ops_per_step": round(summary["ops"] / calls), "busy_ms": round(1e3 * summary["busy_s"] / calls, 3),
@@ -211,6 +210,7 @@ def main(argv=None) -> None:
     parser.add_argument("--no-flops", action="store_true",
                         help="skip XLA's FLOP counts (the same on any machine; they cost compiles)")
     parser.add_argument("--profile-calls", type=int, default=3)
+    parser.add_argument("--out", type=Path, default=None, help="also append the rows to DIR/joint_step.jsonl")
     args = parser.parse_args(argv)
     hidden = tuple(args.hidden or ((64, 64) if args.small else (500, 500)))
     trajectories = args.trajectories or (5 if args.small else 20)
@@ -218,7 +218,7 @@ def main(argv=None) -> None:
     case = make_case(jax.random.PRNGKey(0), hidden=hidden, trajectories=trajectories, horizon=args.horizon)
     shapes = {"obs": 17, "act": 6, "ensemble": 5, "hidden": list(hidden), "batch": trajectories * args.horizon,
               "cg_iters": 10, "max_backtracks": 15}
-    device = jax.devices()[0].device_kind
+    rec = Recorder(args.out and args.out / "joint_step.jsonl", head={"device": jax.devices()[0].device_kind})
     nan = {"reference": float("nan"), "optimised": float("nan")}
     # either variant has one model-sized CG (block's policy CG is tiny)
     product = nan if args.no_flops else model_product_gflop(case)
@@ -228,17 +228,16 @@ def main(argv=None) -> None:
             fn = jax.jit(lambda *c, step=step: step(*c, block_cg=variant == "block"))
             compiled = fn.lower(*case).compile()
             counted = float("nan") if args.no_flops else _gflop(fn, *case)
-            ms = 1e3 * median_time(compiled, *case, repeats=repeats)
-            results[name] = compiled(*case)
-            new, info = results[name]
+            timing = time_calls(compiled, *case, repeats=repeats)
+            new, info = results[name] = timing.out
             profile = {"profile": profile_step(compiled, case, args.profile_calls)} if args.profile else {}
-            print(json.dumps({"device": device, "variant": variant, "step": name, "ms": round(ms, 3),
-                              "gflop_xla": round(counted, 3), "gflop_model_product": round(product[name], 3),
-                              # the model's CG loop body (one product) counted once of its 10 trips
-                              "gflop_est": round(counted + 9 * product[name], 3),
-                              "accepted": bool(info.accepted), "max_abs_step": _max_abs_diff(new, case[0]),
-                              "max_abs_diff_vs_reference": _max_abs_diff(new, results["reference"][0]),
-                              "repeats": repeats, **shapes, **profile}), flush=True)
+            rec.write({"variant": variant, "step": name, "ms": round(1e3 * timing.median_s, 3),
+                       "gflop_xla": round(counted, 3), "gflop_model_product": round(product[name], 3),
+                       # the model's CG loop body (one product) counted once of its 10 trips
+                       "gflop_est": round(counted + 9 * product[name], 3),
+                       "accepted": bool(info.accepted), "max_abs_step": _max_abs_diff(new, case[0]),
+                       "max_abs_diff_vs_reference": _max_abs_diff(new, results["reference"][0]),
+                       "repeats": repeats, **shapes, **profile})
 
 
 if __name__ == "__main__":

@@ -28,6 +28,8 @@ import re
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from benchmarks.common import Recorder
+
 FREE = frozenset({
     "parameter", "constant", "get-tuple-element", "tuple", "bitcast", "after-all", "opt-barrier",
     "add-dependency", "partition-id", "replica-id", "copy-done", "async-done", "all-reduce-done",
@@ -280,11 +282,7 @@ def main(argv=None) -> list[dict]:
            "backend": jax.default_backend(), "device": jax.devices()[0].device_kind,
            **per_step(phase_text(config), steps=steps_of(config), cg_iters=config.cg_iters)}
     row["loops"] = row["loops"][: args.top]
-    print(json.dumps(row, indent=1))
-    if args.out is not None:
-        with open(args.out, "a") as f:
-            f.write(json.dumps(row) + "\n")
-    return [row]
+    return [Recorder(args.out, echo=lambda r: json.dumps(r, indent=1)).write(row)]
 
 
 if __name__ == "__main__":

@@ -21,14 +21,13 @@ Rows go to ``DIR/physics_engines.jsonl`` as they finish (JSON lines, each with i
 from __future__ import annotations
 
 import argparse
-import json
-import time
 from pathlib import Path
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
+from benchmarks.common import Recorder, device_fields, time_calls
 from olbo_jax import envs, rollout
 from olbo_jax.envs import physics
 from olbo_jax.sweep import compiler_options
@@ -39,17 +38,10 @@ def available() -> list[str]:
     return (["warp"] if physics.warp_unavailable() is None else []) + ["mujoco", "jax"]
 
 
-def _timed(fn, *args, repeats: int = 3) -> tuple[float, float]:
-    """``(first call's seconds, best of ``repeats`` later calls)``, each waited for."""
-    t0 = time.perf_counter()
-    jax.block_until_ready(fn(*args))
-    first = time.perf_counter() - t0
-    best = float("inf")
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        jax.block_until_ready(fn(*args))
-        best = min(best, time.perf_counter() - t0)
-    return first, best
+def _timed(run, *args) -> dict:
+    """A row's timing: the first call (compile included) and the best of 3 later calls, each waited for."""
+    t = time_calls(run, *args, repeats=3)
+    return {"first_s": round(t.first_s, 2), "run_s": round(t.best_s, 4)}
 
 
 def floor(engine: str, batch: int, steps: int) -> dict:
@@ -67,9 +59,7 @@ def floor(engine: str, batch: int, steps: int) -> dict:
         return s, kin.com_vel[:, 0, 0]
 
     run = jax.jit(lambda s: jax.lax.scan(body, s, None, length=steps), compiler_options=compiler_options(env))
-    first, best = _timed(run, state)
-    return dict(kind="floor", engine=engine, batch=batch, steps=steps, first_s=round(first, 2), run_s=round(best, 4),
-                ms_per_env_step=round(1e3 * best / steps, 3), env_steps_per_s=round(batch * steps / best))
+    return _per_env_step(dict(kind="floor", engine=engine, batch=batch, steps=steps, **_timed(run, state)))
 
 
 def rollout_row(engine: str, episodes: tuple[int, int], steps: int) -> dict:
@@ -82,31 +72,25 @@ def rollout_row(engine: str, episodes: tuple[int, int], steps: int) -> dict:
     run = jax.jit(lambda p, k: rollout.collect_groups(
         env, policy, p, (k, jax.random.fold_in(k, 1)), num_episodes=episodes, ou_sigma=(0.3, 0.0)),
         compiler_options=compiler_options(env))
-    first, best = _timed(run, jnp.float32(0.5), jax.random.PRNGKey(0))
-    n = sum(episodes)
-    return dict(kind="rollout", engine=engine, batch=n, steps=steps, first_s=round(first, 2), run_s=round(best, 4),
-                ms_per_env_step=round(1e3 * best / steps, 3), env_steps_per_s=round(n * steps / best))
+    timing = _timed(run, jnp.float32(0.5), jax.random.PRNGKey(0))
+    return _per_env_step(dict(kind="rollout", engine=engine, batch=sum(episodes), steps=steps, **timing))
+
+
+def _per_env_step(row: dict) -> dict:
+    """``row`` with its best call's milliseconds per env step and env steps per second."""
+    best, steps = row["run_s"], row["steps"]
+    return dict(row, ms_per_env_step=round(1e3 * best / steps, 3), env_steps_per_s=round(row["batch"] * steps / best))
 
 
 def stage_row(engine: str, env: str, preset: str, seeds: int = 1, algo: str = "l1-mb-trpo", **overrides) -> dict:
     """First and steady ``algo`` stage of ``seeds`` vmapped runs, per phase (``time_*`` seconds); OLBO's
     are joint stages (``warmup_stages=0``)."""
-    from benchmarks.stage_profile import timing_overrides
-    from olbo_jax import config as cfg
-    from olbo_jax.sweep import Sweep
+    from benchmarks.stage_profile import time_stages
 
-    overrides = {**timing_overrides(algo), **overrides}
-    config = cfg.make_config(env, algo, preset, seeds=tuple(range(seeds)), stages=2, physics=engine, **overrides)
-    sweep = Sweep(config)
-    state = sweep.init()
-    jax.block_until_ready(state)
-    state, _, first = sweep.run_stage(state)
-    state, metrics, steady = sweep.run_stage(state)
-    row = dict(kind="stage", engine=engine, env=env, algo=algo, preset=preset, seeds=seeds,
-               first={k: round(v, 3) for k, v in first.items()}, steady={k: round(v, 3) for k, v in steady.items()},
-               compile_s=round(first["time_stage"] - steady["time_stage"], 2),
-               eval_return=[round(float(x), 2) for x in np.atleast_1d(metrics["eval_return"])])
-    return row
+    t = time_stages(env, algo, preset, seeds, physics=engine, **overrides)
+    return dict(kind="stage", engine=engine, env=env, algo=algo, preset=preset, seeds=seeds,
+                first={k: round(v, 3) for k, v in t.first.items()}, steady={k: round(v, 3) for k, v in t.steady.items()},
+                compile_s=round(t.compile_s, 2), eval_return=t.eval_returns())
 
 
 def main(argv=None) -> list[dict]:
@@ -119,20 +103,10 @@ def main(argv=None) -> list[dict]:
     p.add_argument("--algos", nargs="+", default=["l1-mb-trpo"], help="the stage rows' algorithms")
     p.add_argument("--envs", nargs="+", default=["halfcheetah", "swimmer"], help="the stage rows' envs")
     args = p.parse_args(argv)
-    args.out.mkdir(parents=True, exist_ok=True)
-    dev = jax.devices()[0]
     engines = args.engines or available()
     batches = args.batches or ([16] if args.small else [160, 1024])
     steps = 20 if args.small else 200
-    rows = []
-
-    def record(row: dict) -> None:
-        row = {"device": dev.device_kind, "platform": dev.platform, "jax": jax.__version__, **row}
-        rows.append(row)
-        print(json.dumps(row), flush=True)
-        with open(args.out / "physics_engines.jsonl", "a") as f:
-            f.write(json.dumps(row) + "\n")
-
+    rec = Recorder(args.out / "physics_engines.jsonl", head=device_fields())
     jobs = []
     for engine in engines:
         if "floor" in args.kinds:
@@ -142,12 +116,11 @@ def main(argv=None) -> list[dict]:
         if "stage" in args.kinds:
             preset = "smoke" if args.small else "paper"
             jobs += [(stage_row, engine, env, preset, 1, algo) for algo in args.algos for env in args.envs]
-    for fn, *a in jobs:
-        try:
-            record(fn(*a))
-        except Exception as err:  # one engine or kind failing must not lose the others
-            record(dict(kind=fn.__name__, engine=a[0], args=repr(a[1:]), error=repr(err)[:600]))
-    return rows
+    for fn, *a in jobs:  # one engine or kind failing must not lose the others
+        row = rec.attempt(fn, *a, tag=dict(kind=fn.__name__, engine=a[0], args=repr(a[1:])))
+        if row is not None:
+            rec.write(row)
+    return rec.rows
 
 
 if __name__ == "__main__":

@@ -18,13 +18,11 @@ One JSON line per timing (wall and CPU seconds, the 1-minute load average) goes 
 from __future__ import annotations
 
 import argparse
-import json
 import os
-import resource
-import subprocess
 import sys
-import time
 from pathlib import Path
+
+from benchmarks.common import Recorder, time_command
 
 
 def paper_run(folder: Path) -> Path:
@@ -49,17 +47,11 @@ def paper_run(folder: Path) -> Path:
 
 
 def timed(command: list[str]) -> dict[str, float]:
-    """Wall and CPU seconds (user + system) of ``command`` in a fresh process; on a machine shared with
-    other jobs the CPU time is the steadier of the two."""
-    before = resource.getrusage(resource.RUSAGE_CHILDREN)
-    t0 = time.perf_counter()
-    proc = subprocess.run(command, capture_output=True, text=True)
-    wall = time.perf_counter() - t0
-    after = resource.getrusage(resource.RUSAGE_CHILDREN)
-    if proc.returncode != 0:
-        raise SystemExit(f"{' '.join(command)} failed:\n{proc.stderr}")
-    cpu = (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime)
-    return {"wall_s": wall, "cpu_s": cpu, "load_average": os.getloadavg()[0]}
+    """Wall and CPU seconds (user + system) of ``command`` in a fresh process, and the load average after it."""
+    ran = time_command(command)
+    if ran.returncode != 0:
+        raise SystemExit(f"{' '.join(command)} failed:\n{ran.stderr}")
+    return {"wall_s": ran.wall_s, "cpu_s": ran.cpu_s, "load_average": os.getloadavg()[0]}
 
 
 def main(argv=None) -> int:
@@ -73,20 +65,15 @@ def main(argv=None) -> int:
     from olbo_jax import runlog
 
     size = sum(p.stat().st_size for p in (run / runlog.CHECKPOINT_DIR).rglob("*") if p.is_file())
-    rows = []
+    rec = Recorder(args.out / "policy_io.jsonl")
     load = [sys.executable, "-c", f"import olbo_jax; olbo_jax.load_policy({str(run)!r}, seed=0)"]
-    for i in range(args.repeats):
-        rows.append({"what": "load_policy", "run": str(run), "checkpoint_bytes": size, **timed(load)})
+    for _ in range(args.repeats):
+        rec.write({"what": "load_policy", "run": str(run), "checkpoint_bytes": size, **timed(load)})
     video = args.out / "cheetah.mp4"
-    for i in range(args.repeats):
+    for _ in range(args.repeats):
         video.unlink(missing_ok=True)
-        rows.append({"what": "olbo render 10 s", "run": str(run),
-                     **timed([sys.executable, "-m", "olbo_jax", "render", str(run), "--seed", "0",
-                                      "--output", str(video)])})
-    with open(args.out / "policy_io.jsonl", "a") as f:
-        for row in rows:
-            f.write(json.dumps(row) + "\n")
-            print(json.dumps(row))
+        rec.write({"what": "olbo render 10 s", "run": str(run),
+                   **timed([sys.executable, "-m", "olbo_jax", "render", str(run), "--seed", "0", "--output", str(video)])})
     return 0
 
 

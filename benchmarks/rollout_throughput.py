@@ -2,6 +2,7 @@
 
     python -m benchmarks.rollout_throughput --env halfcheetah --batch 1024 4096 16384 65536
     python -m benchmarks.rollout_throughput --small        # a CPU-sized run
+    python -m benchmarks.rollout_throughput --small --out DIR   # and the rows into DIR/rollout_throughput.jsonl
 
 Both sides run ``steps`` env steps of ``n_frames`` physics steps each inside one ``lax.scan``, in the same
 process, after a warm-up call that compiles. The raw loop is the floor: ``vmap(mjx.step)`` on random
@@ -12,20 +13,22 @@ observation (with the post-step COM velocity), the reward and the stored transit
 from __future__ import annotations
 
 import argparse
+from pathlib import Path
 
 import jax
-
-from benchmarks.timing import median_time
 import jax.numpy as jnp
 
+from benchmarks.common import Recorder, device_line, table, time_calls
 from olbo_jax import envs, rollout
 from olbo_jax.envs.physics import mjx
 
+# the table of the rows, also the suite's (benchmarks.throughput)
+COLUMNS = (("env", "{env}"), ("batch", "{batch}"), ("raw vmap(mjx.step) env steps/s", "{raw_sps:,.0f}"),
+           ("olbo_jax rollout env steps/s", "{ours_sps:,.0f}"), ("ratio", "{ratio:.2f}"))
 
-_time = median_time
 
-
-def _raw_loop(env, batch: int, steps: int):
+def raw_loop(env, batch: int, steps: int):
+    """A jitted ``key -> [steps, batch]`` scan of raw ``vmap(mjx.step)`` on random controls: the floor."""
     m = env.engine.mjx_model  # the JAX engine's (benchmarks.physics_engines compares the engines)
 
     @jax.jit
@@ -64,26 +67,23 @@ def main(argv=None) -> list[dict]:
     p.add_argument("--steps", type=int, default=50, help="env steps per timed call")
     p.add_argument("--repeats", type=int, default=3)
     p.add_argument("--small", action="store_true", help="CPU sizes: batch 64 256, 10 steps, one env")
+    p.add_argument("--out", type=Path, default=None, help="also append the rows to DIR/rollout_throughput.jsonl")
     args = p.parse_args(argv)
     if args.small:
         args.env, args.batch, args.steps, args.repeats = ["swimmer"], [64, 256], 10, 2
-    rows = []
-    print(f"device: {jax.devices()[0].device_kind} ({jax.default_backend()}), jax {jax.__version__}", flush=True)
+    print(device_line(), flush=True)
+    rec = Recorder(args.out and args.out / "rollout_throughput.jsonl",
+                   echo=lambda r: f"  {r['env']} batch {r['batch']}: raw {r['raw_sps']:,.0f}/s ours {r['ours_sps']:,.0f}/s")
     for name in args.env:
         env = envs.make(name, episode_length=args.steps, physics="jax")
         for batch in args.batch:
             key = jax.random.PRNGKey(0)
-            raw = _time(_raw_loop(env, batch, args.steps), key, repeats=args.repeats)
-            ours = _time(_ours(env, batch, args.steps), key, repeats=args.repeats)
+            raw = time_calls(raw_loop(env, batch, args.steps), key, repeats=args.repeats).median_s
+            ours = time_calls(_ours(env, batch, args.steps), key, repeats=args.repeats).median_s
             n = batch * args.steps
-            row = dict(env=name, batch=batch, raw_sps=n / raw, ours_sps=n / ours, ratio=raw / ours)
-            rows.append(row)
-            print(f"  {name} batch {batch}: raw {n / raw:,.0f}/s ours {n / ours:,.0f}/s", flush=True)
-    print("\n| env | batch | raw vmap(mjx.step) env steps/s | olbo_jax rollout env steps/s | ratio |")
-    print("|---|---|---|---|---|")
-    for r in rows:
-        print(f"| {r['env']} | {r['batch']} | {r['raw_sps']:,.0f} | {r['ours_sps']:,.0f} | {r['ratio']:.2f} |")
-    return rows
+            rec.write(dict(env=name, batch=batch, raw_sps=n / raw, ours_sps=n / ours, ratio=raw / ours))
+    print("\n" + table(rec.rows, COLUMNS))
+    return rec.rows
 
 
 if __name__ == "__main__":

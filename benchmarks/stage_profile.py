@@ -9,19 +9,24 @@ numbers that tell a latency-bound program from a compute-bound one: the phase's 
 device ops (kernels) ran and their summed time (``busy``: the rest of the wall time is launch latency and
 idle gaps), and the ops that took the most time, by HLO op name. Rows go to ``DIR/profile.jsonl``; the
 suite (``benchmarks.throughput --profile``) calls :func:`profile_sweep` on the stages it times.
+
+The stage timings of the suite, ``benchmarks.floor`` and ``benchmarks.physics_engines`` come from
+:func:`time_stages`: a fresh sweep's first stage and one steady stage, by phase.
 """
 
 from __future__ import annotations
 
 import argparse
 import glob
-import json
 import tempfile
-import time
 from collections import defaultdict
 from pathlib import Path
+from typing import Any, NamedTuple
 
 import jax
+import numpy as np
+
+from benchmarks.common import Recorder, table as markdown_table, time_calls
 
 
 _CPU_CONTAINERS = ("while", "call", "conditional")
@@ -78,9 +83,8 @@ def profile_sweep(sweep, state, *, phases: tuple[str, ...] | None = None, top: i
             continue
         with tempfile.TemporaryDirectory() as trace_dir:
             with jax.profiler.trace(trace_dir):
-                t0 = time.perf_counter()
-                state, _ = sweep.run_phase(name, state, stage)
-                wall = time.perf_counter() - t0
+                timing = time_calls(sweep.run_phase, name, state, stage, repeats=0)
+            (state, _), wall = timing.out, timing.first_s
             (path,) = glob.glob(f"{trace_dir}/**/*.xplane.pb", recursive=True)
             summary = summarize(path, top=top)
         rows.append({"phase": name, "wall_s": wall, **summary,
@@ -92,6 +96,45 @@ def timing_overrides(algo: str) -> dict:
     """Config overrides of a timed stage: OLBO joint from the start (``warmup_stages`` 0), so a steady
     stage is a joint one."""
     return {"warmup_stages": 0} if algo == "olbo" else {}
+
+
+def timing_sweep(env: str, algo: str, preset: str, seeds: int = 1, **overrides):
+    """A fresh ``Sweep`` of seeds ``0 .. seeds - 1`` for two stages, with :func:`timing_overrides` under ``overrides``."""
+    from olbo_jax import config as cfg
+    from olbo_jax.sweep import Sweep
+
+    return Sweep(cfg.make_config(env, algo, preset, seeds=tuple(range(seeds)), stages=2,
+                                 **{**timing_overrides(algo), **overrides}))
+
+
+class StageTimes(NamedTuple):
+    """Two stages of a fresh sweep: ``first`` (compile + run) and ``steady``, each phase's wall seconds (``time_*``)."""
+
+    sweep: Any
+    state: Any  # after the steady stage
+    first: dict[str, float]
+    steady: dict[str, float]
+    metrics: dict  # the steady stage's, one value per run
+
+    @property
+    def compile_s(self) -> float:
+        """The first stage's excess over the steady one: every stage does the same work (fixed fit and TRPO
+        step counts), so this is the compile time."""
+        return self.first["time_stage"] - self.steady["time_stage"]
+
+    def eval_returns(self) -> list[float]:
+        """The steady stage's evaluation return of each run, to 2 decimals."""
+        return [round(float(x), 2) for x in np.atleast_1d(self.metrics["eval_return"])]
+
+
+def time_stages(env: str, algo: str, preset: str, seeds: int = 1, **overrides) -> StageTimes:
+    """The first and one steady stage of :func:`timing_sweep`, by phase."""
+    sweep = timing_sweep(env, algo, preset, seeds, **overrides)
+    state = sweep.init()
+    jax.block_until_ready(state)
+    state, _, first = sweep.run_stage(state)
+    state, metrics, steady = sweep.run_stage(state)
+    return StageTimes(sweep, state, first, steady, metrics)
 
 
 def profile_overrides(algo: str) -> dict:
@@ -110,9 +153,6 @@ def profile_phases(algo: str) -> tuple[str, ...] | None:
 
 
 def main(argv=None) -> list[dict]:
-    from olbo_jax import config as cfg
-    from olbo_jax.sweep import Sweep
-
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--out", type=Path, required=True)
     p.add_argument("--env", default="halfcheetah")
@@ -120,27 +160,24 @@ def main(argv=None) -> list[dict]:
     p.add_argument("--seeds", type=int, default=1)
     p.add_argument("--small", action="store_true", help="the smoke preset (CPU sizes)")
     args = p.parse_args(argv)
-    overrides = {**timing_overrides(args.algo), **({} if args.small else profile_overrides(args.algo))}
-    config = cfg.make_config(args.env, args.algo, "smoke" if args.small else "paper",
-                             seeds=tuple(range(args.seeds)), stages=2, **overrides)
-    sweep = Sweep(config)
+    overrides = {} if args.small else profile_overrides(args.algo)
+    sweep = timing_sweep(args.env, args.algo, "smoke" if args.small else "paper", args.seeds, **overrides)
     state, _, _ = sweep.run_stage(sweep.init())  # compiles every phase
     _, rows = profile_sweep(sweep, state, phases=None if args.small else profile_phases(args.algo))
-    args.out.mkdir(parents=True, exist_ok=True)
-    device = jax.devices()[0].device_kind
-    with open(args.out / "profile.jsonl", "a") as f:
-        for r in rows:
-            f.write(json.dumps({"env": args.env, "algo": args.algo, "seeds": args.seeds, "device": device, **r}) + "\n")
+    rec = Recorder(args.out / "profile.jsonl", echo=None,
+                   head={"env": args.env, "algo": args.algo, "seeds": args.seeds, "device": jax.devices()[0].device_kind})
+    for r in rows:
+        rec.write(r)
     print(table(rows))
     return rows
 
 
 def table(rows: list[dict]) -> str:
-    lines = ["| phase | wall s | device ops | busy s | busy / wall | top ops (ms) |", "|---|---|---|---|---|---|"]
-    for r in rows:
-        tops = ", ".join(f"{t['op']} {t['ms']:.1f}" for t in r["top"][:4])
-        lines.append(f"| {r['phase']} | {r['wall_s']:.3f} | {r['ops']:,} | {r['busy_s']:.3f} | {r['busy_fraction']:.2f} | {tops} |")
-    return "\n".join(lines)
+    """:func:`profile_sweep`'s rows as markdown."""
+    return markdown_table(rows, (
+        ("phase", "{phase}"), ("wall s", "{wall_s:.3f}"), ("device ops", "{ops:,}"), ("busy s", "{busy_s:.3f}"),
+        ("busy / wall", "{busy_fraction:.2f}"),
+        ("top ops (ms)", lambda r: ", ".join(f"{t['op']} {t['ms']:.1f}" for t in r["top"][:4]))))
 
 
 if __name__ == "__main__":

@@ -2,6 +2,7 @@
 
     python -m benchmarks.trpo_throughput                 # GPU sizes: 1, 8, 64 parallel TRPO runs
     python -m benchmarks.trpo_throughput --small         # a CPU-sized run
+    python -m benchmarks.trpo_throughput --small --out DIR   # and the rows into DIR/trpo_throughput.jsonl
 
 Synthetic data, no env: ``[20, 200]`` observations ``N(0, 1)``, actions sampled from the policy and clipped,
 rewards ``N(0, 1)``. Two programs, each jitted and ``vmap``-ed over ``S`` independent runs (seeds and KL
@@ -18,12 +19,12 @@ The data are made beforehand and not timed. Timed after a compiling warm-up call
 from __future__ import annotations
 
 import argparse
-import statistics
-import time
+from pathlib import Path
 
 import jax
 import jax.numpy as jnp
 
+from benchmarks.common import Recorder, device_line, table, time_calls
 from olbo_jax import policy as pol
 from olbo_jax import trpo as T
 
@@ -65,16 +66,9 @@ def _learner(data, max_kl):
     return new, coeffs, info.kl_after
 
 
-def _time(fn, *args, repeats: int) -> tuple[float, float]:
-    t0 = time.perf_counter()
-    jax.block_until_ready(fn(*args))
-    compile_s = time.perf_counter() - t0
-    times = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        jax.block_until_ready(fn(*args))
-        times.append(time.perf_counter() - t0)
-    return compile_s, statistics.median(times)
+COLUMNS = (("program", "{program}"), ("S parallel runs", "{parallel}"), ("batch", lambda r: f"{N * H}"),
+           ("compile+first call s", "{compile_s:.1f}"), ("ms per call", "{ms:.1f}"),
+           ("TRPO iterations/s (all runs)", "{its:.1f}"))
 
 
 def main(argv=None) -> list[dict]:
@@ -82,24 +76,22 @@ def main(argv=None) -> list[dict]:
     p.add_argument("--parallel", nargs="+", type=int, default=[1, 8, 64], help="vmapped TRPO runs S")
     p.add_argument("--repeats", type=int, default=10)
     p.add_argument("--small", action="store_true", help="CPU sizes: S = 1, 4; 3 repeats")
+    p.add_argument("--out", type=Path, default=None, help="also append the rows to DIR/trpo_throughput.jsonl")
     args = p.parse_args(argv)
     if args.small:
         args.parallel, args.repeats = [1, 4], 3
-    print(f"device: {jax.devices()[0].device_kind} ({jax.default_backend()}), jax {jax.__version__}", flush=True)
-    rows = []
+    print(device_line(), flush=True)
+    rec = Recorder(args.out and args.out / "trpo_throughput.jsonl",
+                   echo=lambda r: f"  {r['program']} S={r['parallel']}: {r['ms']:.1f} ms/call, {r['its']:.1f} TRPO it/s")
     for name, fn in [("update", _update), ("learner", _learner)]:
         run = jax.jit(jax.vmap(fn))
         for s in args.parallel:
             data = jax.jit(jax.vmap(_data))(jax.random.split(jax.random.PRNGKey(0), s))
             radii = jnp.linspace(0.005, 0.02, s)
-            compile_s, t = _time(run, data, radii, repeats=args.repeats)
-            rows.append(dict(program=name, parallel=s, compile_s=compile_s, ms=1e3 * t, its=s / t))
-            print(f"  {name} S={s}: {1e3 * t:.1f} ms/call, {s / t:.1f} TRPO it/s", flush=True)
-    print(f"\n| program | S parallel runs | batch | compile+first call s | ms per call | TRPO iterations/s (all runs) |")
-    print("|---|---|---|---|---|---|")
-    for r in rows:
-        print(f"| {r['program']} | {r['parallel']} | {N * H} | {r['compile_s']:.1f} | {r['ms']:.1f} | {r['its']:.1f} |")
-    return rows
+            t = time_calls(run, data, radii, repeats=args.repeats)
+            rec.write(dict(program=name, parallel=s, compile_s=t.first_s, ms=1e3 * t.median_s, its=s / t.median_s))
+    print("\n" + table(rec.rows, COLUMNS))
+    return rec.rows
 
 
 if __name__ == "__main__":
