@@ -128,7 +128,7 @@ while [ $# -gt 0 ]; do
              python3 -m experiments.figures horizon1000 --root /tmp/runs/h1000 --jobs ${jobs[@]} --budget $b > /tmp/runs/h1000.log 2>&1
            fi; echo "rc $?"; tail -n 2 /tmp/runs/h1000*.log ;;
     search) # arms ($SEARCH_JOBS, default all) in $SEARCH_PROCS processes (default 3), each a share of the card's memory
-            procs=${SEARCH_PROCS:-3}; arms=(${SEARCH_JOBS:-$(python3 -c "from experiments.figures import FIGURES; print(' '.join(j[0] for j in FIGURES['h1000-search']))")})
+            procs=${SEARCH_PROCS:-3}; arms=(${SEARCH_JOBS:-$(python3 -c "from experiments.jobs import FIGURES; print(' '.join(j[0] for j in FIGURES['h1000-search']))")})
             for ((p = 0; p < procs; p++)); do
               mine=(); for ((i = p; i < ${#arms[@]}; i += procs)); do mine+=(${arms[i]}); done
               XLA_PYTHON_CLIENT_MEM_FRACTION=$(share $procs) \

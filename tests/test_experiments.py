@@ -1,4 +1,5 @@
-"""``experiments.figures``' job selection: ``--jobs`` runs only the named jobs, an unknown one is a usage error."""
+"""``experiments``: the job table and its selection (``--jobs`` runs only the named jobs, an unknown one is a usage
+error), the runner, and the report's summaries, SAC comparison and claims."""
 
 from __future__ import annotations
 
@@ -11,7 +12,7 @@ ROOT = Path(__file__).resolve().parents[1]
 if str(ROOT) not in sys.path:  # `experiments` is a top-level folder, not part of the installed package
     sys.path.insert(0, str(ROOT))
 
-from experiments import figures  # noqa: E402
+from experiments import figures, jobs, report, runner  # noqa: E402
 
 
 def test_jobs_selects_the_named_jobs_in_figure_order(tmp_path, monkeypatch):
@@ -20,7 +21,7 @@ def test_jobs_selects_the_named_jobs_in_figure_order(tmp_path, monkeypatch):
     trained = []
     monkeypatch.setattr(train, "train", lambda config, out, **kw: trained.append((out.name, config.algo, config.stages)) or 0)
     wanted = ("fig1-halfcheetah-mf-trpo", "fig1-halfcheetah-olbo")
-    assert figures.run("figure1", tmp_path, budget=60, fraction=0.125, jobs=wanted) == 0
+    assert runner.run("figure1", tmp_path, budget=60, fraction=0.125, jobs=wanted) == 0
     # figure order (olbo before mf-trpo), not the order named; 24 stages * 0.125 = 3
     assert trained == [("fig1-halfcheetah-olbo", "olbo", 3), ("fig1-halfcheetah-mf-trpo", "mf-trpo", 3)]
 
@@ -56,7 +57,7 @@ def test_a_final_evaluation_is_the_last_point_and_walls_stay_per_stage(tmp_path)
     final(160)
     ((x, mean, _, n),) = plot.curves([run_dir]).values()
     assert n == 2 and list(x) == [0, 80, 160] and list(mean) == [1.0, 11.0, 42.0]
-    (summary,) = figures.job_summaries(run_dir)
+    (summary,) = report.job_summaries(run_dir)
     # 2 stages of 10 s and 20 s: walls 10, 30; the final point (reaching swimmer's 30) gets the last stage's
     assert (summary["stages"], summary["env_steps"], summary["wall_s"]) == (2, 160, 30.0)
     assert (summary["steps_to_reach"], summary["wall_to_reach_s"]) == (160, 30.0)
@@ -73,11 +74,11 @@ def test_every_job_of_every_figure_is_a_valid_paper_config(tmp_path, monkeypatch
 
     trained = []
     monkeypatch.setattr(train, "train", lambda config, out, **kw: trained.append((out.name, config)) or 0)
-    for figure, jobs in figures.FIGURES.items():
-        assert figures.run(figure, tmp_path, budget=60, fraction=0.01) == 0
-        assert all(name.startswith(figures.PREFIX[figure]) for name, *_ in jobs)
+    for figure, figure_jobs in jobs.FIGURES.items():
+        assert runner.run(figure, tmp_path, budget=60, fraction=0.01) == 0
+        assert all(name.startswith(jobs.PREFIX[figure]) for name, *_ in figure_jobs)
     configs = dict(trained)
-    assert len(configs) == sum(map(len, figures.FIGURES.values()))
+    assert len(configs) == sum(map(len, jobs.FIGURES.values()))
     ablation = configs["abl-halfcheetah-olbo-block-cg"]
     assert ablation.olbo_block_cg and ablation.olbo_model_kl_weight == (1.0, 100.0) and ablation.sweep_size == 4
     five = configs["abl-halfcheetah-olbo-block-cg-5-seeds"]
@@ -88,11 +89,11 @@ def test_every_job_of_every_figure_is_a_valid_paper_config(tmp_path, monkeypatch
     assert not any(configs[n].olbo_block_cg for n in ("fig1-halfcheetah-olbo", "fig1-swimmer-olbo", "h1000-olbo"))
     assert configs["h1000-olbo-block-cg"].olbo_block_cg and configs["h1000-olbo-block-cg"].episode_length == 1000
     # the sample-efficiency search: seeds 0-4 only (100-104 are held out), every arm at 1000-step episodes
-    search = [configs[name] for name, *_ in figures.FIGURES["h1000-search"]]
+    search = [configs[name] for name, *_ in jobs.FIGURES["h1000-search"]]
     assert {(c.seeds, c.gae_lambda, c.episode_length, c.eval_with_collect) for c in search} == {
         ((0, 1, 2, 3, 4), (0.95, 1.0), 1000, True)}
     # olbo-720k: each method's Figure 1 seeds split over three jobs of the paper's 24 stages, none in two
-    parts = {name: configs[name] for name, *_ in figures.FIGURES["olbo-720k"]}
+    parts = {name: configs[name] for name, *_ in jobs.FIGURES["olbo-720k"]}
     assert sorted((c.olbo_block_cg, c.seeds) for c in parts.values()) == [
         (False, (0,)), (False, (1, 2)), (False, (3, 4)), (True, (0,)), (True, (1, 2)), (True, (3, 4))]
     assert {(c.algo, c.env, c.stages) for c in parts.values()} == {("olbo", "halfcheetah", 1)}
@@ -105,20 +106,20 @@ def test_every_job_of_every_figure_is_a_valid_paper_config(tmp_path, monkeypatch
     assert mean_term.dg_max_weight == (0.0,) and mean_term.dg_coef == (1e-3,) and mean_term.sweep_size == 4
     assert {c.stages for c in (dg, mean_term)} == {1} and configs["fig2-noisy-l1-dg"].dg_max_weight == (1.0,)
     # no figure's runs are globbed into another's by its prefix
-    names = [name for jobs in figures.FIGURES.values() for name, *_ in jobs]
-    for figure, prefixes in figures.PREFIX.items():
-        assert {n for n in names if n.startswith(prefixes)} == {name for name, *_ in figures.FIGURES.get(figure, ())}
+    names = [name for figure_jobs in jobs.FIGURES.values() for name, *_ in figure_jobs]
+    for figure, prefixes in jobs.PREFIX.items():
+        assert {n for n in names if n.startswith(prefixes)} == {name for name, *_ in jobs.FIGURES.get(figure, ())}
 
 
 def test_every_claim_names_curves_that_some_figure_job_draws(tmp_path):
     """A claim's two curve names are those ``report`` gives some job's runs (or Brax SAC's), so a typo in
-    :data:`figures.CLAIMS` fails here instead of leaving that claim silently untested."""
+    :data:`report.CLAIMS` fails here instead of leaving that claim silently untested."""
     root = tmp_path / "runs"
-    for jobs in figures.FIGURES.values():
-        for name, env, algo, _, _, overrides in jobs:
+    for figure_jobs in jobs.FIGURES.values():
+        for name, env, algo, _, _, overrides in figure_jobs:
             _fake_run(root, name, env, algo, preset="paper", **overrides)
-    drawn = {s["curve"] for d in sorted(root.iterdir()) for s in figures.job_summaries(d)} | {figures.SAC_CURVE}
-    named = {curve for _, first, second in figures.CLAIMS for curve in (first, second)}
+    drawn = {s["curve"] for d in sorted(root.iterdir()) for s in report.job_summaries(d)} | {report.SAC_CURVE}
+    named = {curve for _, first, second in report.CLAIMS for curve in (first, second)}
     assert named <= drawn, named - drawn
 
 
@@ -130,7 +131,7 @@ def _fake_run(root, name, env, algo, returns=(0.0, 1.0), preset="smoke", step=80
     from olbo_jax import config as cfg
 
     score = returns if callable(returns) else lambda k, r: returns[k]
-    if algo == "olbo":  # as the reported OLBO runs (figures.py's jobs): the shared CG unless told
+    if algo == "olbo":  # as the reported OLBO runs (experiments/jobs.py's): the shared CG unless told
         overrides.setdefault("olbo_block_cg", False)
     config = cfg.make_config(env, algo, preset, seeds=seeds, **overrides)
     d = root / name
@@ -191,7 +192,7 @@ def test_a_job_split_over_programs_is_one_pooled_row_that_the_claims_read(tmp_pa
         _fake_run(root, name, "halfcheetah", "olbo", lambda k, r: value[r["seed"]] * k, seeds=seeds, warmup_stages=0)
     _fake_run(root, "fig1-halfcheetah-olbo", "halfcheetah", "olbo", (0.0, 99.0), step=40, seeds=(0, 1, 2, 3, 4), warmup_stages=0)
     _fake_run(root, "fig1-halfcheetah-mb-trpo", "halfcheetah", "mb-trpo", (0.0, 5.0), seeds=(0, 1, 2, 3, 4), model_loss=("l1",))
-    summaries = figures.report(root, tmp_path / "results")
+    summaries = report.write(root, tmp_path / "results")
     rows = {s["job"]: s for s in summaries if s["figure"] == "olbo-720k"}
     pooled = rows["+".join(name for name, _ in parts)]
     assert (pooled["seeds"], pooled["curve"], pooled["env_steps"]) == (5, "olbo", 160)
@@ -223,7 +224,7 @@ def test_a_claim_reads_the_curve_with_most_seeds_then_the_furthest():
         for order in itertools.permutations(arrivals):
             pool = {}
             for job, seeds, last in order:
-                figures.pool_curve(pool, *curve(job, seeds, last))
+                report.pool_curve(pool, *curve(job, seeds, last))
             assert pool["halfcheetah", 100, "olbo"][0] == kept, order
 
 
@@ -241,7 +242,7 @@ def test_report_draws_a_figures_reference_runs_in_its_plot_only(tmp_path, monkey
     drawn = {}
     real_plot = plot.plot_runs
     monkeypatch.setattr(plot, "plot_runs", lambda dirs, output, **kw: drawn.setdefault(output.name, [d.name for d in dirs]) and real_plot(dirs, output=output, **kw))
-    summaries = figures.report(tmp_path / "runs", tmp_path / "results")
+    summaries = report.write(tmp_path / "runs", tmp_path / "results")
     assert drawn["olbo-block-cg-halfcheetah.png"] == ["abl-halfcheetah-olbo-block-cg", "fig1-halfcheetah-olbo"]
     assert drawn["olbo-block-cg-swimmer.png"] == ["abl-swimmer-olbo-block-cg", "fig1-swimmer-olbo"]
     assert drawn["figure1-swimmer.png"] == ["fig1-swimmer-olbo"]
@@ -273,24 +274,24 @@ def test_horizon_comparison_reads_mb_and_sac_at_50k_100k_200k(tmp_path):
         s.joinpath("sac.jsonl").write_text("".join(json.dumps(
             {"env_steps": x, "eval_return": v, "wall_s": 5.0 * i + seed, "card": "cardX", "seed": seed, "concurrent": 2 - seed}) + "\n"
             for i, (x, v) in enumerate(evals)))
-    mb, sac = figures.horizon_comparison(root)
+    mb, sac = report.horizon_comparison(root)
     assert mb["curve"] == "l1-mb-trpo (halfcheetah)" and mb["seeds"] == 2 and mb["card"] == "cardX"
     at50, at100, at200 = mb["at"]
     assert (at50["env_steps"], at50["return"], at50["wall_s"]) == (50_000, (11.0, 1.0), 20.0)
     assert (at100["env_steps"], at100["return"], at100["wall_s"]) == (100_000, (31.0, 1.0), 40.0)
     assert at200["return"] is None  # its last stage ends at 100k
-    assert sac["curve"] == figures.SAC_LABEL and sac["seeds"] == 2 and sac["concurrent"] == (1, 2)
+    assert sac["curve"] == report.SAC_LABEL and sac["seeds"] == 2 and sac["concurrent"] == (1, 2)
     s50, s100, s200 = sac["at"]
     assert (s50["env_steps"], s50["return"], s50["wall_s"]) == (48_640, (100.5, 0.5), 5.5)
     assert (s100["env_steps"], s100["return"], s100["wall_s"]) == (99_200, (201.5, 1.5), 10.5)
     assert s200["return"] is None  # 150k is no evaluation at 200k
-    table = figures._compare_table([mb, sac])
+    table = report.compare_table([mb, sac])
     assert "100.5 +- 0.5 at 48,640 (6)" in table and "11.0 +- 1.0 (20)" in table and "cardX, 1-2 processes sharing it (by seed) |" in table
     assert table.count("not reached") == 2
     assert "| cardX |" in table  # the model-based job ran alone
-    assert "| cardX, 2 processes sharing it |" in figures._compare_table([dict(sac, concurrent=(2, 2))])
+    assert "| cardX, 2 processes sharing it |" in report.compare_table([dict(sac, concurrent=(2, 2))])
     # the report draws SAC in the horizon1000 plot and writes the comparison
-    summaries = figures.report(root, tmp_path / "results")
+    summaries = report.write(root, tmp_path / "results")
     assert "brax-sac" in (tmp_path / "results" / "horizon1000.md").read_text()
     # and SAC's row of the table: means 0, 100.5, 201.5, 300 over its 2 seeds, 300 (halfcheetah's stated
     # return) first at 150k, where the wall is (15 + 16) / 2; its rows record no episode length: 1000
@@ -303,7 +304,7 @@ def test_horizon_comparison_reads_mb_and_sac_at_50k_100k_200k(tmp_path):
     assert (tmp_path / "results" / "horizon1000-halfcheetah.png").stat().st_size > 0
     # and SAC's curve into the figure's CSV beside the model-based one: mean and std over its seeds
     csv_rows = (tmp_path / "results" / "horizon1000.csv").read_text().splitlines()
-    assert f"sac-seed*,{figures.SAC_LABEL},48640,100.5000,0.5000,2" in csv_rows
+    assert f"sac-seed*,{report.SAC_LABEL},48640,100.5000,0.5000,2" in csv_rows
     assert sum(r.startswith("h1000-l1-mb-trpo,") for r in csv_rows) == 4
     # its table row names the episodes, which are not the paper preset's
     assert config.episode_length != cfg.make_config("halfcheetah", "l1-mb-trpo", "paper").episode_length
@@ -335,8 +336,8 @@ def test_claims_are_welch_tests_at_the_last_common_step(tmp_path):
     job("fig1-swimmer-mb-trpo", "mb-trpo", per_stage, lambda k, r: float(r["seed"]), env="swimmer", model_loss=("l1",))
     job("fig2-noisy-l1-dg", "l1-mb-trpo", 30_000, lambda k, r: 1.0 + r["dg_coef"], seeds=(0,), env="noisy-halfcheetah",
         dg_coef=(0.0, 1e-3))
-    figures.report(root, tmp_path / "results")
-    rows = {(r["claim"], r["env"]): r for r in figures.claims(_pool(root))}
+    report.write(root, tmp_path / "results")
+    rows = {(r["claim"], r["env"]): r for r in report.claims(_pool(root))}
     vs_mse = rows["L1 loss beats MSE", "halfcheetah"]
     ref = stats.ttest_ind(l1, mse, equal_var=False)
     assert vs_mse["steps"] == (60_000, 60_000) and vs_mse["first"][2] == vs_mse["second"][2] == 3
@@ -367,8 +368,8 @@ def _pool(root):
 
     pool = {}
     for d in sorted(root.iterdir()):
-        for s in figures.job_summaries(d):
-            figures.pool_curve(pool, s, plot.curves([d]))
+        for s in report.job_summaries(d):
+            report.pool_curve(pool, s, plot.curves([d]))
     return pool
 
 
@@ -378,7 +379,7 @@ def test_report_reads_jobs_flat_or_by_experiment_and_card_but_not_replications(t
     _fake_run(tmp_path, "fig1-swimmer-mb-trpo", "swimmer", "mb-trpo", model_loss=("l1",))
     _fake_run(tmp_path / "figure1-swimmer" / "cpu-2026-01-01", "fig1-swimmer-mf-trpo", "swimmer", "mf-trpo")
     _fake_run(tmp_path / "figure1-swimmer" / "replications" / "cpu-2026-01-02", "fig1-swimmer-mf-trpo", "swimmer", "mf-trpo")
-    dirs = figures.figure_dirs(tmp_path, "figure1")
+    dirs = jobs.figure_dirs(tmp_path, "figure1")
     assert [d.relative_to(tmp_path).as_posix() for d in dirs] == [
         "fig1-swimmer-mb-trpo", "figure1-swimmer/cpu-2026-01-01/fig1-swimmer-mf-trpo"]
 
@@ -393,7 +394,7 @@ def test_the_search_chooses_on_seeds_0_4_and_holds_out_100_104(tmp_path, monkeyp
 
     root = tmp_path / "runs"
     best = "h1000s-batch40k"
-    for name, env, algo, seeds, _, overrides in figures.FIGURES["h1000-search"]:
+    for name, env, algo, seeds, _, overrides in jobs.FIGURES["h1000-search"]:
         # every arm scores its run index; the best arm's lambda-0.95 runs (runs 0-4) score 100 more
         _fake_run(root, name, env, algo, preset="paper", seeds=tuple(range(seeds)), step=100_000,
                   returns=lambda k, r, name=name: k * (1.0 + r["run"] + 100.0 * (name == best and r["gae_lambda"] == 0.95)),
@@ -419,4 +420,4 @@ def test_the_search_chooses_on_seeds_0_4_and_holds_out_100_104(tmp_path, monkeyp
     # the report has a row per (arm, lambda), best first
     text = se.report(root, tmp_path / "results")
     rows = [line for line in text.splitlines() if line.startswith("| batch") or line.startswith("| base")]
-    assert len(rows) == 2 * len(figures.FIGURES["h1000-search"]) and rows[0].startswith("| batch40k | 0.95 |")
+    assert len(rows) == 2 * len(jobs.FIGURES["h1000-search"]) and rows[0].startswith("| batch40k | 0.95 |")

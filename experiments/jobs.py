@@ -1,0 +1,121 @@
+"""The experiments' job table: what each figure trains, and where its run folders are.
+
+Each job is one ``olbo train`` sweep (the seeds of one method, or part of them where a method's seeds are
+split over jobs, or of the three MB-TRPO baselines, or of Figure 2's two curves, vmapped in one program) in
+its own folder under a root, named after the job. :mod:`experiments.runner` trains them,
+:mod:`experiments.report` reads them back; ``python -m experiments.figures`` is the command line of both.
+"""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+MB_LOSSES = ("l1", "l2", "mse")
+# the paper preset at 1000-step episodes (horizon1000's jobs): imagined rollouts stay 200 steps (E.4.3)
+H1000 = {"episode_length": 1000, "episodes_per_stage": 25, "imagine_horizon": 200}
+# the sample-efficiency search's arms (h1000-search): (name, stages to 200k, overrides of H1000). The levers
+# that set no shape cost nothing to add to one program; these set shapes, one program each: imagined samples
+# a TRPO step (4k: the paper's; 40k: 200 imagined trajectories), TRPO steps a stage, real episodes a stage
+# (10: stages of 10k steps, the buffer kept at 120k transitions), the policy's width
+SEARCH_ARMS = (
+    ("base", 8, {}),
+    ("batch40k", 8, {"trpo_batch_size": 40_000}),
+    ("batch40k-iters300", 8, {"trpo_batch_size": 40_000, "trpo_iters_per_stage": 300}),
+    ("batch40k-stages10k", 20, {"trpo_batch_size": 40_000, "episodes_per_stage": 10, "buffer_stages": 12}),
+    ("batch40k-iters300-policy64", 8, {"trpo_batch_size": 40_000, "trpo_iters_per_stage": 300, "policy_hidden": (64, 64)}),
+)
+# (job name, env, algo, seeds, stages, overrides); seeds: a count (seeds 0 ... n-1) or the seeds themselves,
+# a tuple, for a job split over programs (olbo-720k). Stages reach the paper's x-axis: HalfCheetah 150
+# episodes x 200 steps = 3e4 per stage, to ~7e5 (24 stages); Swimmer 60 x 200 = 1.2e4, to ~1.6e5 (14).
+# The three MB-TRPO baselines are one mb-trpo job (their 15 runs in one program, sharing the latency-bound
+# physics), Figure 2's two curves one dg_coef sweep (0 is L1-MB-TRPO itself).
+FIGURES = {
+    "figure1": [job for env, stages in (("halfcheetah", 24), ("swimmer", 14)) for job in (
+        (f"fig1-{env}-mb-trpo", env, "mb-trpo", 5, stages, {"model_loss": MB_LOSSES}),
+        (f"fig1-{env}-olbo", env, "olbo", 5, stages, {"olbo_block_cg": False}),
+        (f"fig1-{env}-mf-trpo", env, "mf-trpo", 5, stages, {}),
+    )],
+    "figure2": [("fig2-noisy-l1-dg", "noisy-halfcheetah", "l1-mb-trpo", 4, 47, {"dg_coef": (0.0, 1e-3)})],
+    # 25 episodes of 1000 steps a stage (the paper's HalfCheetah stage is 30k steps), so that the stages end
+    # at 50k, 100k and 200k steps, where the comparison with Brax SAC is read; 8 stages reach 200k. OLBO
+    # twice: with its default joint step (one CG per block) and with the shared CG (the default before)
+    "horizon1000": [(f"h1000-{algo}{suffix}", "halfcheetah", algo, 4, 8, {**H1000, **extra})
+                    for algo, suffix, extra in (("l1-mb-trpo", "", {}), ("olbo", "-block-cg", {}),
+                                                ("olbo", "", {"olbo_block_cg": False}))],
+    # not a figure of the paper: OLBO's joint step with one CG per block (policy, model) instead of one shared
+    # CG, at model-KL weights 1 (the paper's joint KL) and 100, 2 seeds each, 3 joint stages after the 3
+    # warm-up ones (docs/experiments/olbo-block-cg.md); the second job is the same at Figure 1's size, 5 seeds
+    # at W = 1; the third asks the same on Swimmer
+    "olbo-block-cg": [("abl-halfcheetah-olbo-block-cg", "halfcheetah", "olbo", 2, 6,
+                       {"olbo_block_cg": True, "olbo_model_kl_weight": (1.0, 100.0)}),
+                      ("abl-halfcheetah-olbo-block-cg-5-seeds", "halfcheetah", "olbo", 5, 24, {"olbo_block_cg": True}),
+                      ("abl-swimmer-olbo-block-cg", "swimmer", "olbo", 5, 14, {"olbo_block_cg": True})],
+    # not a figure of the paper either: L1-MB-TRPO with imagined states unbounded (the paper's, its own
+    # control here) and bounded at 10 stds of the data (--imagine-obs-bound); a few imagined trajectories of
+    # some seeds reach 2,000 stds (docs/experiments/obs-bound.md). 3 seeds each, 6 stages
+    "obs-bound": [("abl-halfcheetah-l1-obs-bound", "halfcheetah", "l1-mb-trpo", 3, 6, {"imagine_obs_bound": (0.0, 10.0)})],
+    # Figure 2 again with imagined states bounded at 10 stds: unbounded, a few critics are frozen fitted on
+    # states 1e6 stds out (TD loss 1e7-1e15), so figure2 does not say whether D^G helps with a sane critic
+    # (docs/experiments/dg-bounded.md). The second job keeps D^G's mean term alone (the max term is 98 % of it)
+    "dg-bounded": [
+        ("abl-noisy-l1-dg-bounded", "noisy-halfcheetah", "l1-mb-trpo", 4, 47,
+         {"dg_coef": (0.0, 1e-3), "imagine_obs_bound": (10.0,)}),
+        ("abl-noisy-l1-dg-bounded-mean-term", "noisy-halfcheetah", "l1-mb-trpo", 4, 47,
+         {"dg_coef": (1e-3,), "dg_max_weight": (0.0,), "imagine_obs_bound": (10.0,)}),
+    ],
+    # OLBO on HalfCheetah over the paper's whole 24 stages (7.2e5 steps; figure1's OLBO job ran 6), with the
+    # paper's shared CG and with one CG per block. Each method's 5 seeds are split over jobs of 1 and 2 seeds,
+    # each short enough for a GPU call of bounded length (a job resumes only where its checkpoint is);
+    # report pools a method's parts into one 5-seed curve: distinct seeds of one config, each an independent
+    # draw whichever program or machine ran it
+    "olbo-720k": [(f"olbo-720k-halfcheetah{variant}-" + (f"seeds-{seeds[0]}-{seeds[-1]}" if len(seeds) > 1 else f"seed-{seeds[0]}"),
+                   "halfcheetah", "olbo", seeds, 24, overrides)
+                  for variant, overrides in (("", {"olbo_block_cg": False}), ("-block-cg", {"olbo_block_cg": True}))
+                  for seeds in ((0,), (1, 2), (3, 4))],
+    # not a figure of the paper: the search of a sample-efficient L1-MB-TRPO at 1000-step episodes
+    # (experiments/sample_efficiency.py). Seeds 0-4 only: the chosen
+    # arm is reported on seeds 100-104, which no arm saw. Each arm is one program that also sweeps GAE's
+    # lambda (0.95, the usual choice at long horizons, and the paper's 1.0); the evaluation runs in the
+    # collection scan (eval_with_collect), one 1000-step scan a stage fewer
+    "h1000-search": [(f"h1000s-{arm}", "halfcheetah", "l1-mb-trpo", 5, stages,
+                      {**H1000, "eval_with_collect": True, "gae_lambda": (0.95, 1.0), **overrides})
+                     for arm, stages, overrides in SEARCH_ARMS],
+}
+# a figure's run folders are those under --root named with one of its prefixes (job_dirs)
+PREFIX = {"figure1": ("fig1-",), "figure2": ("fig2-",), "horizon1000": ("h1000-",),
+          "olbo-block-cg": ("abl-halfcheetah-olbo-block-cg", "abl-swimmer-olbo-block-cg"),
+          "obs-bound": ("abl-halfcheetah-l1-obs-bound",), "dg-bounded": ("abl-noisy-l1-dg-bounded",),
+          "olbo-720k": ("olbo-720k-",), "h1000-search": ("h1000s-",), "h1000-heldout": ("h1000h-",)}
+# runs of other figures drawn in a figure's plots as its reference (the ablations against the paper's
+# figures; a curve's label names its non-default settings, so the two never merge). Not figure1's OLBO in
+# olbo-720k's: its seeds are the same curve's, run again (plot.curves refuses a seed in two folders)
+REFERENCE = {"olbo-block-cg": ("fig1-halfcheetah-mb-trpo", "fig1-halfcheetah-olbo", "fig1-swimmer-mb-trpo", "fig1-swimmer-olbo"),
+             "dg-bounded": ("fig2-noisy-l1-dg",), "olbo-720k": ("fig1-halfcheetah-mb-trpo", "fig1-halfcheetah-mf-trpo")}
+
+
+def job_dirs(root: Path, prefix: str) -> list[Path]:
+    """The job folders named ``prefix*`` directly under ``root`` (where ``run`` writes them) or at
+    ``root/<experiment>/<card>-<date>/`` (the committed results' layout), sorted by name."""
+    return sorted({*root.glob(f"{prefix}*"), *root.glob(f"*/*/{prefix}*")}, key=lambda d: (d.name, d))
+
+
+def figure_dirs(root: Path, figure: str) -> list[Path]:
+    """The run folders under ``root`` named with one of ``figure``'s prefixes (:data:`PREFIX`), sorted."""
+    return sorted({d for p in PREFIX[figure] for d in job_dirs(root, p)}, key=lambda d: (d.name, d))
+
+
+
+def job_configs(figure: str, fraction: float = 1.0, jobs: tuple[str, ...] = ()) -> list[tuple[str, object]]:
+    """``(job name, paper-preset config)`` of ``figure``'s jobs (those named in ``jobs``, or all) in table
+    order, each to ``ceil(fraction * stages)`` stages."""
+    from olbo_jax import config as cfg
+
+    out = []
+    for name, env, algo, seeds, stages, overrides in FIGURES[figure]:
+        if jobs and name not in jobs:
+            continue
+        stages = min(stages, max(1, math.ceil(fraction * stages)))
+        seeds = tuple(range(seeds)) if isinstance(seeds, int) else tuple(seeds)
+        out.append((name, cfg.make_config(env, algo, "paper", seeds=seeds, stages=stages, **overrides)))
+    return out
