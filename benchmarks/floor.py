@@ -3,8 +3,9 @@
     python -m benchmarks.floor --out DIR                                   # one GPU, Warp physics (~8 min)
     python -m benchmarks.floor --small --physics mujoco --out DIR          # a CPU-sized smoke of every row
 
-Rows go to ``DIR/floor.jsonl`` (JSON lines, each with the device, jax's version and the row's wall time
-since the script's start) as each is made, so a run stopped by a time limit keeps what it measured. In
+Rows go to ``DIR/floor.jsonl`` (JSON lines, each with the seconds since the script's start, ``elapsed_s``,
+and after the ``run200k`` rows the device and jax's version) as each is made, so a run stopped by a time
+limit keeps what it measured. In
 order (the cheapest and the most asked first; ``--budget`` seconds skip the rows that no longer fit,
 each skipped row saying so):
 
