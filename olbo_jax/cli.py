@@ -205,39 +205,46 @@ def _select_options(parser: argparse.ArgumentParser, *, many: bool) -> None:
                         help="the checkpoint after K stages (default: the newest intact one)")
 
 
+def _policy_command(sub, name: str, summary: str, description: str, *, many: bool):
+    """A subcommand on a trained policy: its parser, with the options that choose the run(s)."""
+    parser = sub.add_parser(name, help=summary, description=description)
+    _select_options(parser, many=many)
+    return parser
+
+
 def _add_policy_commands(sub, engines) -> None:
-    ev = sub.add_parser(
-        "eval", help="the return of a trained policy's mean action on fresh episodes, per run",
-        description="Evaluates the mean action (no exploration noise) of each chosen run's policy on fresh "
+    ev = _policy_command(
+        sub, "eval", "the return of a trained policy's mean action on fresh episodes, per run",
+        "Evaluates the mean action (no exploration noise) of each chosen run's policy on fresh "
         "episodes of its task at its episode length: episode i starts from env.reset(PRNGKey(episode_seed + i)), "
         "as gymnasium's reset(seed=episode_seed + i) of olbo_jax.gym. Prints a table, or JSON lines with --json.",
+        many=True,
     )
-    _select_options(ev, many=True)
     ev.add_argument("--episodes", type=_positive_int, default=None, metavar="N",
                     help="episodes per run (default: the run's eval_episodes)")
     ev.add_argument("--episode-seed", type=_integer, default=0, metavar="E", help="the first episode's seed (default: 0)")
     ev.add_argument("--physics", default=None, metavar="{" + ",".join(engines) + "}",
                     help="the engine (default: the run's, or C MuJoCo where that cannot run here)")
     ev.add_argument("--json", action="store_true", help="one JSON object per run on stdout instead of the table")
-    video = sub.add_parser(
-        "render", help="a video (.mp4 or .gif) of a trained policy's mean action, rendered headless",
-        description="Steps the policy's task on C MuJoCo from the start state of episode --episode-seed and "
+    video = _policy_command(
+        sub, "render", "a video (.mp4 or .gif) of a trained policy's mean action, rendered headless",
+        "Steps the policy's task on C MuJoCo from the start state of episode --episode-seed and "
         "renders each env step with MuJoCo's renderer (EGL, else OSMesa; MUJOCO_GL picks one). Needs the "
         "render extra (pip install \"olbo_jax[render]\").",
+        many=False,
     )
-    _select_options(video, many=False)
     video.add_argument("--output", required=True, type=Path, metavar="FILE", help="the video: .mp4 or .gif")
     video.add_argument("--seconds", type=_number, default=10.0, metavar="T", help="simulated seconds (default: 10)")
     video.add_argument("--episode-seed", type=_integer, default=0, metavar="E", help="the start state's seed (default: 0)")
     video.add_argument("--width", type=_positive_int, default=480, metavar="W", help="pixels (default: 480)")
     video.add_argument("--height", type=_positive_int, default=360, metavar="H", help="pixels (default: 360)")
     video.add_argument("--force", action="store_true", help="replace --output if it exists")
-    export = sub.add_parser(
-        "export", help="a trained policy's weights and observation normaliser as plain numpy arrays (.npz)",
-        description="Writes the policy as arrays (obs_mean, obs_std, w0, b0, ..., log_std, num_layers; "
+    export = _policy_command(
+        sub, "export", "a trained policy's weights and observation normaliser as plain numpy arrays (.npz)",
+        "Writes the policy as arrays (obs_mean, obs_std, w0, b0, ..., log_std, num_layers; "
         "docs/usage.md gives the numpy forward pass).",
+        many=False,
     )
-    _select_options(export, many=False)
     export.add_argument("--output", required=True, type=Path, metavar="FILE", help="the .npz file")
     export.add_argument("--force", action="store_true", help="replace --output if it exists")
 

@@ -88,14 +88,8 @@ def discounted_returns(reward: jax.Array, done: jax.Array, *, discount: float | 
     return _discounted_cumsum(reward, done, discount)
 
 
-def gae_and_returns(
-    reward: jax.Array,
-    value: jax.Array,
-    done: jax.Array,
-    *,
-    discount: float | jax.Array = 0.99,
-    gae_lambda: float | jax.Array = 1.0,
-) -> tuple[jax.Array, jax.Array]:
+def gae_and_returns(reward: jax.Array, value: jax.Array, done: jax.Array, *, discount: float | jax.Array = 0.99,
+                    gae_lambda: float | jax.Array = 1.0) -> tuple[jax.Array, jax.Array]:
     """``(gae_advantages(...), discounted_returns(...))`` of the same ``[..., T]`` batch in one reverse scan
     (half the loop trips of the two apart): the two recursions are stacked on a new leading axis, each row
     with its own rate, every element computed as the two apart compute it."""
@@ -286,7 +280,7 @@ def line_search(
         k, _, _, _ = carry
         new = candidate(k)
         surrogate, kl = surrogate_fn(new), kl_fn(new)
-        ok = (surrogate > surrogate_before) & (kl <= max_kl) & jnp.isfinite(surrogate) & jnp.isfinite(kl)
+        ok = _acceptable(surrogate, kl, surrogate_before, max_kl)
         return jnp.where(ok, k, k + 1), ok, surrogate, kl
 
     zero = jnp.zeros((), jnp.result_type(surrogate_before))
@@ -294,22 +288,21 @@ def line_search(
     new_params = jax.tree_util.tree_map(
         lambda p, c: jnp.where(accepted, c, p), params, candidate(jnp.minimum(k, max_backtracks - 1))
     )
-    surrogate_after = jnp.where(accepted, surrogate, surrogate_before)
-    kl_after = jnp.where(accepted, kl, 0.0)
-    return new_params, accepted, k.astype(jnp.int32), surrogate_after, kl_after
+    return new_params, accepted, k.astype(jnp.int32), *_after(accepted, surrogate, kl, surrogate_before)
 
 
-def batched_line_search(
-    surrogate_fn: ScalarFn,
-    kl_fn: ScalarFn,
-    params: PyTree,
-    full_step: PyTree,
-    surrogate_before: jax.Array,
-    *,
-    max_kl: float | jax.Array,
-    backtrack_ratio: float | jax.Array,
-    max_backtracks: int,
-) -> tuple[PyTree, jax.Array, jax.Array, jax.Array, jax.Array]:
+def _acceptable(surrogate, kl, surrogate_before, max_kl) -> jax.Array:
+    """Step 4's test of a candidate: a larger surrogate within the trust region, both finite."""
+    return (surrogate > surrogate_before) & (kl <= max_kl) & jnp.isfinite(surrogate) & jnp.isfinite(kl)
+
+
+def _after(accepted, surrogate, kl, surrogate_before) -> tuple[jax.Array, jax.Array]:
+    """The surrogate and KL after the line search: the accepted candidate's, else the old policy's."""
+    return jnp.where(accepted, surrogate, surrogate_before), jnp.where(accepted, kl, 0.0)
+
+
+def batched_line_search(surrogate_fn, kl_fn, params, full_step, surrogate_before, *, max_kl, backtrack_ratio,
+                        max_backtracks: int):
     """:func:`line_search`'s choice, with all ``max_backtracks`` candidates evaluated in one ``vmap``: no
     loop (one pass of batched kernels), ``max_backtracks`` times the arithmetic of a full step accepted at
     once. The accepted candidate is the same; its surrogate and KL come from the batched pass, whose
@@ -322,14 +315,12 @@ def batched_line_search(
         return surrogate_fn(new), kl_fn(new)
 
     surrogates, kls = jax.vmap(evaluate)(ratios)
-    ok = (surrogates > surrogate_before) & (kls <= max_kl) & jnp.isfinite(surrogates) & jnp.isfinite(kls)
+    ok = _acceptable(surrogates, kls, surrogate_before, max_kl)
     accepted = jnp.any(ok)
     k = jnp.where(accepted, jnp.argmax(ok), max_backtracks).astype(jnp.int32)
     pick = jnp.minimum(k, max_backtracks - 1)
     new_params = jax.tree_util.tree_map(lambda p, s: jnp.where(accepted, p + ratios[pick] * s, p), params, full_step)
-    surrogate_after = jnp.where(accepted, surrogates[pick], surrogate_before)
-    kl_after = jnp.where(accepted, kls[pick], 0.0)
-    return new_params, accepted, k, surrogate_after, kl_after
+    return new_params, accepted, k, *_after(accepted, surrogates[pick], kls[pick], surrogate_before)
 
 
 LINE_SEARCHES = {"sequential": line_search, "batched": batched_line_search}
