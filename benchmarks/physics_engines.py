@@ -3,7 +3,7 @@
     python -m benchmarks.physics_engines --out DIR                  # one GPU: every engine that runs there
     python -m benchmarks.physics_engines --small --out DIR          # a CPU-sized smoke
 
-For each engine of :mod:`olbo_jax.envs.physics` that runs on this machine (``jax``, ``warp`` where a
+For each engine of the registry (:mod:`olbo_jax.engines`) that runs on this machine (``jax``, ``warp`` where a
 CUDA device and warp-lang are present, ``mujoco``), on brax's ``half_cheetah.xml``:
 
 * ``floor``: the engine alone, a jitted ``lax.scan`` of 200 env steps of ``vmap(engine.step)`` under a
@@ -28,14 +28,13 @@ import jax.numpy as jnp
 import numpy as np
 
 from benchmarks.common import Recorder, device_fields, time_calls
-from olbo_jax import envs, rollout
-from olbo_jax.envs import physics
+from olbo_jax import engines, envs, rollout
 from olbo_jax.sweep import compiler_options
 
 
 def available() -> list[str]:
-    """The engines that run here, the fast ones first."""
-    return (["warp"] if physics.warp_unavailable() is None else []) + ["mujoco", "jax"]
+    """The engines that run here, in the registry's order (``auto``'s: the fast ones first)."""
+    return [name for name in engines.names() if engines.get(name).unavailable() is None]
 
 
 def _timed(run, *args) -> dict:
