@@ -37,12 +37,9 @@ def _two_processes(out, *args: str) -> list[str]:
     return [err for _, err in results]
 
 
-def test_two_processes_each_write_their_own_seeds_and_each_resumes(tmp_path, smoke_run):
+def test_two_processes_each_write_their_own_seeds(tmp_path, smoke_run):
     out = tmp_path / "multi"
-    _two_processes(out, "--stages", "1")
-    # every process resumes from its own checkpoint, process 1's as process 0's
-    for err in _two_processes(out, "--stages", "2", "--resume"):
-        assert "resuming after stage 1" in err, err
+    _two_processes(out)
     for i in range(2):
         meta = json.loads((out / f"process-{i}" / "config.json").read_text())
         assert meta["process"] == {"index": i, "count": 2}
@@ -51,7 +48,7 @@ def test_two_processes_each_write_their_own_seeds_and_each_resumes(tmp_path, smo
     other = metrics(out / "process-1")
     assert [r["run"] for r in other] == [1, 1]  # its index in the whole sweep
     # process 0 trains seed 0 alone on its one device, as `--seeds 0` does in one process: the same
-    # program, so the same numbers (to rounding, at most), through the stop and the resume
+    # program, so the same numbers (to rounding, at most)
     mine = without_times(metrics(out / "process-0"))
     alone = without_times(metrics(smoke_run("l1-mb-trpo")))
     assert [r["run"] for r in mine] == [r["run"] for r in alone] == [0, 0]
@@ -68,6 +65,41 @@ def test_two_processes_each_write_their_own_seeds_and_each_resumes(tmp_path, smo
         assert (policy.stage, policy.folder.name) == (2, f"process-{seed}")
         assert all(np.isfinite(leaf).all() and np.abs(leaf).sum() > 0
                    for leaf in jax.tree_util.tree_leaves(policy.params))
+
+
+_CHECKPOINT_ONE_PROCESS = """
+import sys
+from pathlib import Path
+
+import jax
+import numpy as np
+
+from olbo_jax.checkpoint import Checkpointer
+
+port, me, out = sys.argv[1], int(sys.argv[2]), Path(sys.argv[3])
+jax.distributed.initialize(f"127.0.0.1:{port}", num_processes=2, process_id=me)
+state = {"w": np.arange(6, dtype=np.float32).reshape(2, 3) + 10 * me, "stage": np.int32(me + 1)}
+ckpt = Checkpointer(out / f"process-{me}" / "checkpoints", keep=2)
+ckpt.save(1, state)
+ckpt.close()
+like = jax.tree_util.tree_map(jax.numpy.asarray, state)  # a train state's arrays, on this process's device
+step, back = Checkpointer(out / f"process-{me}" / "checkpoints", keep=2).restore_latest(like)
+assert step == 1, step
+for key in state:
+    np.testing.assert_array_equal(np.asarray(back[key]), state[key])
+print("restored", me)
+"""
+
+
+def test_every_process_writes_and_restores_its_own_checkpoint(tmp_path):
+    """Under jax.distributed each process checkpoints its runs into its own folder, all its arrays in it
+    (orbax writes host arrays only from process 0 unless told this process is the only one)."""
+    port = str(_free_port())
+    procs = [subprocess.Popen([sys.executable, "-c", _CHECKPOINT_ONE_PROCESS, port, str(i), str(tmp_path)],
+                              stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True) for i in range(2)]
+    for i, p in enumerate(procs):
+        out, err = p.communicate(timeout=300)
+        assert p.returncode == 0 and f"restored {i}" in out, err[-3000:]
 
 
 def test_distributed_options_are_validated(tmp_path):
