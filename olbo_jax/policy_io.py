@@ -5,7 +5,7 @@ sweep varies them, its hyperparameters) at the newest intact checkpoint, or afte
 stages. Only the policy, its observation normaliser and the stage counters are read from the checkpoint
 (:func:`olbo_jax.checkpoint.restore_entries`): no buffer, no model, no env, nothing compiled, and no
 physics engine, so a run trained with Warp on a GPU loads on a CPU without warp-lang. Every algorithm keeps
-its policy in the same place of its state (:class:`olbo_jax.phases.TrainState`'s ``policy`` and
+its policy in the same place of its state (:class:`olbo_jax.train_state.TrainState`'s ``policy`` and
 ``obs_norm``; OLBO's ``pi~`` adds the model to it, which the policy does not need).
 
 ``evaluate`` runs the protocol of training's evaluation phase (:func:`olbo_jax.phases.evaluate`): the mean
@@ -37,7 +37,7 @@ from olbo_jax import policy as pol
 from olbo_jax.config import SWEEPABLE, Config
 from olbo_jax.runlog import RunDirError
 
-# what a run's policy needs of its saved state (olbo_jax.phases.TrainState's field names)
+# what a run's policy needs of its saved state (olbo_jax.train_state.TrainState's field names)
 _ENTRIES = ("policy", "obs_norm", "stage", "env_steps")
 # what selects a run of a sweep, besides its seed
 SELECTORS = ("run", "seed", "model_loss", *SWEEPABLE)
