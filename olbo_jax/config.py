@@ -158,6 +158,11 @@ class Config:
     policy_out_scale: float = _field(
         1.0, "the policy's output layer starts at its Glorot weights times this (1: rllab's, E.3; 0.01 starts every "
         "seed near the mean action 0)", range=_POSITIVE, quick=0.01)
+    trpo_validate_every: int = _field(
+        0, "ME-TRPO's ensemble validation: every N TRPO steps of a stage's imagined policy phase, the mean action's "
+        "imagined return under each model member alone is compared with the last check's; once fewer than "
+        "trpo-validation-fraction of the members improve, the stage takes no more TRPO steps (0: off, every step taken)",
+        range=_AT_LEAST_0)
     trpo_iters_per_stage: int = _field(100, "TRPO steps a stage takes on imagined data (E.4.3)", range=_POSITIVE,
                                        quick=20, smoke=3)
     trpo_batch_size: int = _field(4000, "imagined samples of a TRPO step (E.4.3)", range=_POSITIVE,
@@ -223,6 +228,8 @@ class Config:
     ou_theta: tuple[float, ...] = _sweepable(0.15, "the exploration's Ornstein-Uhlenbeck mean reversion", _ABOVE_0)
     ou_sigma: tuple[float, ...] = _sweepable(0.3, "the exploration's Ornstein-Uhlenbeck noise scale", _AT_LEAST_0)
     # 0.1 = sqrt(max_kl): the KL of one TRPO step
+    trpo_validation_fraction: tuple[float, ...] = _sweepable(
+        0.7, "the fraction of members that must improve at each validation (trpo-validate-every; ME-TRPO: 0.7)", _UNIT)
     kl_radius: tuple[float, ...] = _sweepable(0.1, "delta of eqs. (4.3), (4.8): the trust region's radius", _ABOVE_0)
     dg_coef: tuple[float, ...] = _sweepable(0.0, "weight of D^G in the model loss (the paper: 1e-3); 0 is off",
                                             _AT_LEAST_0)

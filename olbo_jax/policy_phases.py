@@ -165,8 +165,50 @@ def _iterations(s: Setup, state: TrainState, hp: HParams, iteration, length: int
 
 def imagined_policy_phase(s: Setup, state: TrainState, hp: HParams, stage: jax.Array | None = None):
     """Phase 3 of MB-TRPO: ``trpo_iters_per_stage`` TRPO steps of the policy, each on a fresh imagined batch
-    of ``trpo_batch_size`` samples started from buffer states (E.4.3: 100 steps of 4000)."""
+    of ``trpo_batch_size`` samples started from buffer states (E.4.3: 100 steps of 4000); with
+    ``trpo_validate_every`` > 0, stopped by ME-TRPO's validation (:func:`validated_iterations`)."""
+    if s.config.trpo_validate_every > 0:
+        return validated_iterations(s, state, hp)
     return _iterations(s, state, hp, imagined_iteration, s.config.trpo_iters_per_stage, True)
+
+
+def validated_iterations(s: Setup, state: TrainState, hp: HParams):
+    """:func:`imagined_iteration`'s TRPO steps under ME-TRPO's validation (Kurutach et al. 2018, 4.2).
+
+    Validation start states are drawn once a stage from the buffer (``imagined_trajectories`` of them),
+    from a key folded out of the run's, which the steps' draws do not see: a validation that never stops
+    (fraction 0) trains what the phase trains without it.
+    At the phase's start and after every ``trpo_validate_every`` steps, :func:`dynamics.member_returns`
+    scores the mean action under each member alone; a check at which fewer than
+    ``hp.trpo_validation_fraction`` of the members improve on the previous check stops the stage's
+    policy updates. The scan keeps its static length: a step after the stop is computed and dropped (a
+    masked step, which under ``vmap`` is what any per-run stop costs), its KL and acceptance count as 0,
+    and ``trpo_steps_taken`` is the fraction of the stage's steps that were applied.
+    """
+    every, length = s.config.trpo_validate_every, s.config.trpo_iters_per_stage
+    # the validation's draws leave the run's key as it is, so the steps draw what they draw without it
+    k_start, k_returns = jax.random.split(jax.random.fold_in(state.key, 0x7A11D))
+    start = dynamics.sample_start_obs(state.buffer, k_start, s.config.imagined_trajectories)
+
+    def returns(st: TrainState) -> jax.Array:
+        return dynamics.member_returns(
+            st.model.params, st.model.normaliser, lambda pp, obs, k: pol.mean_action(*pp, obs), (st.policy, st.obs_norm),
+            s.env.reward, start, k_returns, horizon=s.config.imagine_horizon, obs_bound=hp.imagine_obs_bound)
+
+    def iteration(carry, i):
+        st, last, stopped = carry
+        new, m = imagined_iteration(s, st, hp)
+        keep = lambda old, upd: jnp.where(stopped, old, upd)  # noqa: E731
+        st = jax.tree_util.tree_map(keep, st, new)
+        m = {**m, "kl": jnp.where(stopped, 0.0, m["kl"]), "accepted": jnp.where(stopped, 0.0, m["accepted"]),
+             "steps_taken": (~stopped).astype(jnp.float32)}
+        check = (i + 1) % every == 0  # the scan's index, the same in every run: a real branch under vmap
+        now = jax.lax.cond(check, returns, lambda _: last, st)
+        failed = check & (jnp.mean((now > last).astype(jnp.float32)) < hp.trpo_validation_fraction)
+        return (st, now, stopped | failed), m
+
+    (state, _, _), m = jax.lax.scan(iteration, (state, returns(state), jnp.array(False)), jnp.arange(length))
+    return state, phase_metrics(m, state.policy, True)
 
 
 def real_policy_phase(s: Setup, state: TrainState, hp: HParams, stage: jax.Array | None = None):

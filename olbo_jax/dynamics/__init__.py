@@ -33,6 +33,7 @@ from olbo_jax.dynamics.imagination import (
     RewardFn,
     imagine,
     imagine_scan,
+    member_returns,
     sample_start_obs,
 )
 from olbo_jax.dynamics.loss import ERROR_NORMS, NORMS, error_norm, model_loss
@@ -57,7 +58,7 @@ from olbo_jax.dynamics.model import (
 from olbo_jax.rollout import Transition  # the data every function here takes
 
 __all__ = [
-    "DynamicsConfig", "DynamicsState", "ERROR_NORMS", "ExtraLoss", "FitHParams", "MEMBER_MODES", "MEMBER_TILE",
+    "DynamicsConfig", "DynamicsState", "ERROR_NORMS", "ExtraLoss", "FitHParams", "MEMBER_MODES", "MEMBER_TILE", "member_returns",
     "NORMS", "NextStateFn", "Normaliser", "Params", "PolicyFn", "PyTree", "RewardFn", "Transition", "adam_step",
     "bound_obs", "denormalise_delta", "ensemble_apply", "error_norm", "fit", "fit_steps", "gaussian_log_prob",
     "holdout_mask", "identity_normaliser", "imagine", "imagine_scan", "init", "init_params", "log_prob",

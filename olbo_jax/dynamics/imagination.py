@@ -32,6 +32,7 @@ from olbo_jax.dynamics.model import (
     Params,
     PyTree,
     _is_static_zero,
+    _mlp,
     bound_obs,
     denormalise_delta,
     ensemble_apply,
@@ -106,6 +107,36 @@ def imagine(
         ensemble_size=ensemble_size, member_mode=member_mode, obs_bound=obs_bound, keep_sample=False, unroll=unroll,
     )
     return traj
+
+
+def member_returns(
+    params: Params, normaliser: Normaliser, policy_fn: PolicyFn, policy_params: PyTree, reward_fn: RewardFn,
+    start_obs: jax.Array, key: jax.Array, *, horizon: int, obs_bound: jax.Array | float = 0.0,
+) -> jax.Array:
+    """``[E]``: the mean imagined return from ``start_obs`` ``[B, obs_dim]`` under each ensemble member alone.
+
+    ME-TRPO's validation (Kurutach et al. 2018, section 4.2) asks whether a policy update improves the
+    return under most of the members: a return that rises under one member and falls under the others is
+    the policy exploiting that member's errors. Every trajectory of member ``e``'s rollout steps by ``e``'s
+    prediction (the action clipped to [-1, 1], as :func:`imagine`), with the same ``key`` for every member,
+    so that the members differ by their predictions alone.
+    """
+    ensemble_size = jax.tree_util.tree_leaves(params)[0].shape[0]
+
+    def one(e):
+        member = jax.tree_util.tree_map(lambda p: p[e], params)
+
+        def next_state(obs, action, members, k_noise):
+            z = _mlp(member, normalise_inputs(normaliser, obs, jnp.clip(action, -1.0, 1.0)))
+            return obs + denormalise_delta(normaliser, z)
+
+        traj, _ = imagine_scan(
+            next_state, policy_fn, policy_params, reward_fn, normaliser, start_obs, key, horizon=horizon,
+            ensemble_size=ensemble_size, member_mode="fixed", obs_bound=obs_bound, keep_sample=False,
+        )
+        return traj.reward.sum(axis=-1).mean()
+
+    return jax.vmap(one)(jnp.arange(ensemble_size))
 
 
 # next_state(obs [B, obs_dim], action [B, act_dim], member [B] int, key) -> the model's next state [B, obs_dim]
