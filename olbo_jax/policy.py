@@ -86,9 +86,8 @@ def policy_init(key: jax.Array, obs_dim: int, act_dim: int, config: GaussianMLPP
         (glorot(k, (n_in, n_out), jnp.float32), jnp.zeros((n_out,), jnp.float32))
         for k, n_in, n_out in zip(keys, sizes[:-1], sizes[1:])
     )
-    if config.out_scale != 1.0:
-        w, b = layers[-1]
-        layers = (*layers[:-1], (w * config.out_scale, b))
+    w, b = layers[-1]
+    layers = (*layers[:-1], (w * config.out_scale, b))  # times 1 is exact: rllab's weights to the bit
     return PolicyParams(layers, jnp.full((act_dim,), math.log(config.init_std), jnp.float32))
 
 

@@ -29,7 +29,7 @@ from olbo_jax import policy as pol
 from olbo_jax import rollout
 from olbo_jax import trpo as trpo_lib
 from olbo_jax.config import HParams
-from olbo_jax.phases import all_finite
+from olbo_jax.phases import all_finite, mean_policy
 from olbo_jax.train_state import COUNTS, Metrics, Setup, TrainState, split
 
 
@@ -175,13 +175,12 @@ def imagined_policy_phase(s: Setup, state: TrainState, hp: HParams, stage: jax.A
 def validated_iterations(s: Setup, state: TrainState, hp: HParams):
     """:func:`imagined_iteration`'s TRPO steps under ME-TRPO's validation (Kurutach et al. 2018, 4.2).
 
-    Validation start states are drawn once a stage from the buffer (``imagined_trajectories`` of them),
-    from a key folded out of the run's, which the steps' draws do not see: a validation that never stops
-    (fraction 0) trains what the phase trains without it.
     At the phase's start and after every ``trpo_validate_every`` steps, :func:`dynamics.member_returns`
     scores the mean action under each member alone; a check at which fewer than
     ``hp.trpo_validation_fraction`` of the members improve on the previous check stops the stage's
-    policy updates. The scan keeps its static length: a step after the stop is computed and dropped (a
+    policy updates. The validation's start states are drawn once a stage from the buffer
+    (``imagined_trajectories`` of them), from a key folded out of the run's, which the steps' draws do not
+    see: a validation that never stops (fraction 0) trains what the phase trains without it. The scan keeps its static length: a step after the stop is computed and dropped (a
     masked step, which under ``vmap`` is what any per-run stop costs), its KL and acceptance count as 0,
     and ``trpo_steps_taken`` is the fraction of the stage's steps that were applied.
     """
@@ -192,7 +191,7 @@ def validated_iterations(s: Setup, state: TrainState, hp: HParams):
 
     def returns(st: TrainState) -> jax.Array:
         return dynamics.member_returns(
-            st.model.params, st.model.normaliser, lambda pp, obs, k: pol.mean_action(*pp, obs), (st.policy, st.obs_norm),
+            st.model.params, st.model.normaliser, mean_policy, (st.policy, st.obs_norm),
             s.env.reward, start, k_returns, horizon=s.config.imagine_horizon, obs_bound=hp.imagine_obs_bound)
 
     def iteration(carry, i):

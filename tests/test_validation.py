@@ -8,14 +8,10 @@ import pytest
 
 from olbo_jax import config as cfg
 from olbo_jax import dynamics
-from olbo_jax import policy as pol
 from olbo_jax import stage
+from olbo_jax.phases import mean_policy
 
 from conftest import compiled_env
-
-
-def _mean_fn(pp, obs, key):
-    return pol.mean_action(*pp, obs)
 
 
 ENSEMBLE = 5  # members of the smoke model here: a check asks each of them
@@ -48,13 +44,13 @@ def test_member_returns_are_each_members_own_imagined_return(fitted):
     model, env = state.model, compiled_env("swimmer").env
     start = dynamics.sample_start_obs(state.buffer, jax.random.PRNGKey(1), 6)
     key = jax.random.PRNGKey(2)
-    got = jax.jit(lambda p: dynamics.member_returns(p, model.normaliser, _mean_fn, (state.policy, state.obs_norm),
+    got = jax.jit(lambda p: dynamics.member_returns(p, model.normaliser, mean_policy, (state.policy, state.obs_norm),
                                                     env.reward, start, key, horizon=8))(model.params)
     ensemble = ENSEMBLE
     assert got.shape == (ensemble,)
     for e in range(ensemble):
         copies = jax.tree_util.tree_map(lambda x: jnp.repeat(x[e:e + 1], ensemble, axis=0), model.params)
-        traj = dynamics.imagine(copies, model.normaliser, _mean_fn, (state.policy, state.obs_norm), env.reward,
+        traj = dynamics.imagine(copies, model.normaliser, mean_policy, (state.policy, state.obs_norm), env.reward,
                                 start, key, horizon=8)
         np.testing.assert_allclose(got[e], traj.reward.sum(-1).mean(), rtol=1e-5, atol=1e-5)
     assert len(set(np.asarray(got).round(4))) == ensemble  # the members differ
