@@ -29,13 +29,14 @@
 #            process on the card ($SAC_FLAGS, e.g. "--num-evals 11 --stop-after 46000"), beside h1000's runs
 #   h1000    horizon1000's L1-MB-TRPO and default OLBO jobs ($H1000_JOBS), 4 seeds to 200k, one after the
 #            other, or with H1000_PARALLEL=1 side by side
-#   search   the sample-efficiency search's arms ($SEARCH_JOBS, default all; experiments/sample_efficiency.py)
-#            in $SEARCH_PROCS processes sharing the card
-#   heldout  the chosen arm and the paper preset on seeds 100-104, alone ($HELDOUT_FLAGS)
+#   search   experiments jobs of any figure ($SEARCH_JOBS, default every arm of h1000-search; e.g. arms and
+#            h1000h-paper) dealt round-robin to $SEARCH_PROCS processes sharing the card
+#   heldout  h1000-heldout's jobs (the paper preset, and the committed choice of the search) on seeds 100-109
 #   figure   experiments.figures $FIGURE ($FIGURE_JOBS: those jobs only; $FIGURE_FRACTION of their stages)
 # The training jobs stop at a stage boundary before $CALL_LIMIT s (default 570) since the script's start,
-# and resume where they stopped; suite and sac fit the same limit. After each job the runs' config, metrics
-# and logs (no checkpoints) are packed into $OUT/runs.tgz, so a call cut short returns the jobs it finished.
+# and resume where they stopped; suite and sac fit the same limit. After each job, and every 30 s while one
+# runs, the runs' config, metrics and logs (no checkpoints) are packed into $OUT/runs.tgz, so a call cut
+# short returns every stage it finished.
 #
 # With .jaxcache/ carried (JAX compilation cache entries, ignored by git), the jobs start from those
 # entries, and those this machine writes come back as $OUT/jaxcache.tgz (at most 16 MiB): unpacked into
@@ -61,9 +62,11 @@ timed() {  # timed LOG COMMAND...: COMMAND's output into LOG, then its exit stat
   local rc=$?
   echo "rc $rc wall $(python3 -c "import time; print(round(time.time() - $t0, 1))") s" | tee -a "$out"
 }
-pack() {  # the runs' config, metrics and logs (no checkpoints) in one archive, replaced whole
-  (cd /tmp/runs && tar czf "$OUT/.runs.tgz" $(find . -name config.json -o -name metrics.jsonl -o -name final_eval.jsonl \
-    -o -name sac.jsonl -o -name '*choice.json' -o -name '*.log') 2>/dev/null) && mv "$OUT/.runs.tgz" "$OUT/runs.tgz"
+pack() {  # the runs' config, metrics and logs (no checkpoints) in one archive, replaced whole (a temporary
+  # of this shell's own, as the 30 s packer runs beside the jobs' packs)
+  local tmp="$OUT/.runs-$BASHPID.tgz"
+  (cd /tmp/runs && tar czf "$tmp" $(find . -name config.json -o -name metrics.jsonl -o -name final_eval.jsonl \
+    -o -name sac.jsonl -o -name '*choice.json' -o -name '*.log') 2>/dev/null) && mv "$tmp" "$OUT/runs.tgz"
 }
 cache_in() {  # the carried compilation cache entries, and a list of them (what need not come back)
   mkdir -p /tmp/jaxcache && cp -rn .jaxcache/. /tmp/jaxcache/ && ls .jaxcache > /tmp/jaxcache.carried
@@ -86,6 +89,8 @@ esac
 } >> "$OUT/machine.txt" 2>&1
 tail -3 "$OUT/machine.txt"
 [ -d .jaxcache ] && cache_in
+( while sleep 30; do pack; done ) & PACKER=$!
+trap 'kill $PACKER 2>/dev/null' EXIT
 while [ $# -gt 0 ]; do
   job=$1; shift
   log "start $job"
@@ -132,10 +137,10 @@ while [ $# -gt 0 ]; do
             for ((p = 0; p < procs; p++)); do
               mine=(); for ((i = p; i < ${#arms[@]}; i += procs)); do mine+=(${arms[i]}); done
               XLA_PYTHON_CLIENT_MEM_FRACTION=$(share $procs) \
-                python3 -m experiments.figures h1000-search --root /tmp/runs/search --jobs ${mine[@]} --budget $(budget 90) \
+                python3 -m experiments.figures jobs --root /tmp/runs/search --jobs ${mine[@]} --budget $(budget 90) \
                 > /tmp/runs/search-$p.log 2>&1 &
             done; wait; tail -n 3 /tmp/runs/search-*.log ;;
-    heldout) python3 -m experiments.sample_efficiency heldout --root /tmp/runs/search --budget $(budget 70) ${HELDOUT_FLAGS:-} \
+    heldout) python3 -m experiments.figures h1000-heldout --root /tmp/runs/search --budget $(budget 70) \
                > /tmp/runs/heldout.log 2>&1; echo "rc $?" | tee -a /tmp/runs/heldout.log; tail -n 3 /tmp/runs/heldout.log ;;
     figure) python3 -m experiments.figures "${FIGURE:?figure needs FIGURE}" --root /tmp/runs/figures --fraction ${FIGURE_FRACTION:-1.0} \
               --budget $(budget 70) ${FIGURE_JOBS:+--jobs $FIGURE_JOBS} > /tmp/runs/figure-$FIGURE.log 2>&1

@@ -24,7 +24,8 @@ from experiments import jobs, report, runner
 
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("what", choices=[*jobs.FIGURES, "report"])
+    p.add_argument("what", choices=[*jobs.FIGURES, "jobs", "report"],
+                   help="a figure's jobs; jobs: the jobs named by --jobs, of any figure, in that order; report")
     p.add_argument("--root", type=Path, default=Path("experiments/runs"))
     p.add_argument("--results", type=Path, default=Path("experiments/results"))
     p.add_argument("--budget", type=float, default=540.0, help="seconds; stops at a stage boundary after it")
@@ -34,10 +35,13 @@ def main(argv=None) -> int:
     if args.what == "report":
         report.write(args.root, args.results)
         return 0
-    names = {job[0] for job in jobs.FIGURES[args.what]}
+    figure = None if args.what == "jobs" else args.what
+    names = {job[0] for figure_jobs in ([jobs.FIGURES[figure]] if figure else jobs.FIGURES.values()) for job in figure_jobs}
     if unknown := sorted(set(args.jobs) - names):
         p.exit(2, f"experiments: unknown job {', '.join(unknown)} of {args.what} (jobs: {', '.join(sorted(names))})\n")
-    return runner.run(args.what, args.root, args.budget, args.fraction, tuple(args.jobs))
+    if figure is None and not args.jobs:
+        p.exit(2, "experiments: jobs needs --jobs NAME...\n")
+    return runner.run(figure, args.root, args.budget, args.fraction, tuple(args.jobs))
 
 
 if __name__ == "__main__":

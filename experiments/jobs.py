@@ -14,17 +14,45 @@ from pathlib import Path
 MB_LOSSES = ("l1", "l2", "mse")
 # the paper preset at 1000-step episodes (horizon1000's jobs): imagined rollouts stay 200 steps (E.4.3)
 H1000 = {"episode_length": 1000, "episodes_per_stage": 25, "imagine_horizon": 200}
-# the sample-efficiency search's arms (h1000-search): (name, stages to 200k, overrides of H1000). The levers
-# that set no shape cost nothing to add to one program; these set shapes, one program each: imagined samples
-# a TRPO step (4k: the paper's; 40k: 200 imagined trajectories), TRPO steps a stage, real episodes a stage
-# (10: stages of 10k steps, the buffer kept at 120k transitions), the policy's width
-SEARCH_ARMS = (
-    ("base", 8, {}),
-    ("batch40k", 8, {"trpo_batch_size": 40_000}),
-    ("batch40k-iters300", 8, {"trpo_batch_size": 40_000, "trpo_iters_per_stage": 300}),
-    ("batch40k-stages10k", 20, {"trpo_batch_size": 40_000, "episodes_per_stage": 10, "buffer_stages": 12}),
-    ("batch40k-iters300-policy64", 8, {"trpo_batch_size": 40_000, "trpo_iters_per_stage": 300, "policy_hidden": (64, 64)}),
-)
+# the sample-efficiency search (experiments/sample_efficiency.py): rounds of arms, each arm one program of
+# the search seeds x its swept values; (name, stages to exactly 200k, overrides of H1000). A tuple of several
+# values is a traced sweep inside the arm's program; a static field (a shape or a loop count) takes its own
+# arm. Round r1 has the levers that existed before the search: GAE's lambda, imagined states bounded at 10
+# stds, 10x the imagined samples a TRPO step (200 trajectories), 3x the TRPO steps, ME-TRPO's validation
+# (fraction 0 never stops: the same program without it), stages of 10k real steps with all data kept
+SEARCH_SEEDS = tuple(range(8))
+HELDOUT_SEEDS = tuple(range(100, 110))
+_VALIDATED = {"trpo_batch_size": 40_000, "trpo_validate_every": 10, "trpo_validation_fraction": (0.0, 0.7)}
+SEARCH_ROUNDS = {
+    "r1": (
+        ("base", 8, {"gae_lambda": (0.95, 1.0), "imagine_obs_bound": (0.0, 10.0)}),
+        ("b40k-val", 8, {**_VALIDATED, "gae_lambda": (0.95,)}),
+        ("b40k-i300-val", 8, {**_VALIDATED, "trpo_iters_per_stage": 300, "gae_lambda": (0.95,)}),
+        ("s10k-b40k-val", 20, {**_VALIDATED, "episodes_per_stage": 10, "buffer_stages": 20, "gae_lambda": (0.95,)}),
+    ),
+}
+SEARCH_ARMS = tuple((f"{rnd}-{arm}", stages, overrides) for rnd, arms in SEARCH_ROUNDS.items()
+                    for arm, stages, overrides in arms)
+# the held-out protocol, the same for every held-out job: seeds 100-109, 200k steps, the evaluation inside
+# the collection scan (10 episodes of the mean action), the final policy's in final_eval.jsonl
+HELDOUT = {**H1000, "eval_with_collect": True}
+# the search's choice, committed, so that the held-out job needs nothing a search job left on its machine
+CHOICE_FILE = Path(__file__).with_name("sample_efficiency_choice.json")
+
+
+def heldout_jobs(choice_file: Path = CHOICE_FILE) -> list[tuple]:
+    """The held-out jobs: the paper preset at 1000-step episodes, then (once ``choice_file`` exists) the
+    search's choice, both on :data:`HELDOUT_SEEDS` under :data:`HELDOUT`'s protocol."""
+    import json
+
+    out = [("h1000h-paper", "halfcheetah", "l1-mb-trpo", HELDOUT_SEEDS, 8, dict(HELDOUT))]
+    if choice_file.exists():
+        choice = json.loads(choice_file.read_text())
+        out.append((f"h1000h-{choice['arm']}", "halfcheetah", "l1-mb-trpo", HELDOUT_SEEDS, choice["stages"],
+                    {**HELDOUT, **choice["overrides"]}))
+    return out
+
+
 # (job name, env, algo, seeds, stages, overrides); seeds: a count (seeds 0 ... n-1) or the seeds themselves,
 # a tuple, for a job split over programs (olbo-720k). Stages reach the paper's x-axis: HalfCheetah 150
 # episodes x 200 steps = 3e4 per stage, to ~7e5 (24 stages); Swimmer 60 x 200 = 1.2e4, to ~1.6e5 (14).
@@ -74,13 +102,12 @@ FIGURES = {
                   for variant, overrides in (("", {"olbo_block_cg": False}), ("-block-cg", {"olbo_block_cg": True}))
                   for seeds in ((0,), (1, 2), (3, 4))],
     # not a figure of the paper: the search of a sample-efficient L1-MB-TRPO at 1000-step episodes
-    # (experiments/sample_efficiency.py). Seeds 0-4 only: the chosen
-    # arm is reported on seeds 100-104, which no arm saw. Each arm is one program that also sweeps GAE's
-    # lambda (0.95, the usual choice at long horizons, and the paper's 1.0); the evaluation runs in the
-    # collection scan (eval_with_collect), one 1000-step scan a stage fewer
-    "h1000-search": [(f"h1000s-{arm}", "halfcheetah", "l1-mb-trpo", 5, stages,
-                      {**H1000, "eval_with_collect": True, "gae_lambda": (0.95, 1.0), **overrides})
+    # (experiments/sample_efficiency.py), on seeds 0-7 only; the chosen setting and the paper preset are
+    # then run on seeds 100-109, which no arm saw (h1000-heldout). The evaluation runs in the collection
+    # scan (eval_with_collect), one 1000-step scan a stage fewer
+    "h1000-search": [(f"h1000s-{arm}", "halfcheetah", "l1-mb-trpo", SEARCH_SEEDS, stages, {**HELDOUT, **overrides})
                      for arm, stages, overrides in SEARCH_ARMS],
+    "h1000-heldout": heldout_jobs(),
 }
 # a figure's run folders are those under --root named with one of its prefixes (job_dirs)
 PREFIX = {"figure1": ("fig1-",), "figure2": ("fig2-",), "horizon1000": ("h1000-",),
@@ -106,13 +133,14 @@ def figure_dirs(root: Path, figure: str) -> list[Path]:
 
 
 
-def job_configs(figure: str, fraction: float = 1.0, jobs: tuple[str, ...] = ()) -> list[tuple[str, object]]:
-    """``(job name, paper-preset config)`` of ``figure``'s jobs (those named in ``jobs``, or all) in table
-    order, each to ``ceil(fraction * stages)`` stages."""
+def job_configs(figure: str | None, fraction: float = 1.0, jobs: tuple[str, ...] = ()) -> list[tuple[str, object]]:
+    """``(job name, paper-preset config)`` of ``figure``'s jobs (of every figure's, with ``figure`` None; those
+    named in ``jobs``, or all) in table order, each to ``ceil(fraction * stages)`` stages."""
     from olbo_jax import config as cfg
 
     out = []
-    for name, env, algo, seeds, stages, overrides in FIGURES[figure]:
+    table = FIGURES[figure] if figure is not None else [job for figure_jobs in FIGURES.values() for job in figure_jobs]
+    for name, env, algo, seeds, stages, overrides in table:
         if jobs and name not in jobs:
             continue
         stages = min(stages, max(1, math.ceil(fraction * stages)))

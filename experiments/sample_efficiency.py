@@ -1,19 +1,25 @@
-"""Sample efficiency at 1000-step episodes: a search on seeds 0-4, the chosen arm reported on seeds 100-104.
+"""Sample efficiency at 1000-step episodes: a search on seeds 0-7, its choice reported on seeds 100-109.
 
-    python -m experiments.figures h1000-search --root R --budget 540           # every arm, seeds 0-4
-    python -m experiments.sample_efficiency choose --root R                    # the arm and lambda chosen
-    python -m experiments.sample_efficiency heldout --root R --budget 540      # it and the paper preset, seeds 100-104
-    python -m experiments.sample_efficiency report --root R --results DIR      # every arm's row, the held-out rows
+    python -m experiments.figures h1000-search --root R --budget 540        # every arm, seeds 0-7
+    python -m experiments.sample_efficiency choose --root R                 # writes the committed choice file
+    python -m experiments.figures h1000-heldout --root R --budget 540       # paper preset and choice, seeds 100-109
+    python -m experiments.sample_efficiency report --root R --results DIR   # every arm's row, the held-out test
 
-The search's arms are :data:`experiments.jobs.SEARCH_ARMS`, each one program of seeds 0-4 times GAE's
-lambda in (0.95, 1.0). :func:`choose` takes, of every (arm, lambda) curve, the one with the highest mean
-evaluation return at its last point (200k real steps); nothing of seeds 100-104 enters the choice.
-:func:`heldout` then trains that arm at that lambda on :data:`HELDOUT_SEEDS`, alone on the device first (its
-wall time is the method's), then the paper preset at 1000-step episodes (``horizon1000``'s L1-MB-TRPO job) on
-the same seeds, and writes the choice beside them (``h1000h-choice.json``), so the held-out comparison is
-between equal seeds. ``report`` writes ``sample-efficiency.md``: every arm's row (the search's whole table,
-not only the chosen arm's), the held-out rows with their wall times, the Welch test of the chosen arm
-against the paper preset on the held-out seeds, and the held-out curves beside Brax SAC's.
+The search's arms are :data:`experiments.jobs.SEARCH_ROUNDS`: each arm is one program that trains the seeds
+:data:`~experiments.jobs.SEARCH_SEEDS` times the values it sweeps (traced hyperparameters), so an arm has one
+*setting* per combination of its swept values. Selection without fooling ourselves:
+
+* :func:`choose` compares settings only at exactly :data:`TARGET_STEPS` real steps (the final policy's
+  evaluation, ``final_eval.jsonl``), and only once every arm under the root has finished every stage with
+  every seed: a setting cut short, or one that lost a seed to unstable training, is not comparable and the
+  choice refuses to be made (a failed seed counts as not finished, not as a low score);
+* it writes the chosen setting, with its static and swept values, to the committed
+  :data:`~experiments.jobs.CHOICE_FILE`, which the held-out jobs read (``h1000-heldout``), so the held-out
+  job needs nothing a search job left on its machine;
+* the held-out jobs run the choice and the paper preset on :data:`~experiments.jobs.HELDOUT_SEEDS`, which no
+  arm saw, under one protocol (:data:`~experiments.jobs.HELDOUT`), and :func:`report` tests the choice
+  against the paper preset there (Welch); every setting of the search goes into the report, not only the
+  winner, with its mean at 50k, 100k and 200k steps.
 """
 
 from __future__ import annotations
@@ -23,122 +29,130 @@ import json
 import sys
 from pathlib import Path
 
-from experiments import jobs, report as figures_report, runner
+import numpy as np
 
-HELDOUT_SEEDS = (100, 101, 102, 103, 104)
-CHOICE_FILE = "h1000h-choice.json"
+from experiments import jobs, report as figures_report
+
+TARGET_STEPS = 200_000
+AT = (50_000, 100_000, TARGET_STEPS)
 ARMS = {f"h1000s-{arm}": (arm, stages, overrides) for arm, stages, overrides in jobs.SEARCH_ARMS}
 
 
-def arm_rows(root: Path) -> list[dict]:
-    """One row per (arm, lambda) curve of the search under ``root``: its settings, the return (mean, std over
-    seeds) at :data:`experiments.report.COMPARE_AT` and at its last point, and the job's wall seconds."""
-    from olbo_jax import plot, runlog
+def setting_rows(run_dir: Path) -> list[dict]:
+    """One row per setting (combination of swept values) of a job folder: each seed's evaluation return at
+    :data:`AT` steps (``None`` where not reached), the seeds that finished at :data:`TARGET_STEPS`, and the
+    job's wall seconds; ``finished``: every seed of the config has its final evaluation at TARGET_STEPS."""
+    from olbo_jax import runlog
 
-    rows = []
-    for run_dir in jobs.figure_dirs(root, "h1000-search"):
-        if run_dir.name not in ARMS or not (run_dir / "metrics.jsonl").exists():
+    meta = runlog.read_config(run_dir)
+    config = meta["config"]
+    swept = [n for n in meta.get("sweepable", []) if isinstance(config.get(n), list) and len(config[n]) > 1]
+    metrics = runlog.read_metrics(run_dir / runlog.METRICS_FILE)
+    finals = runlog.read_metrics(run_dir / runlog.FINAL_EVAL_FILE)
+    groups: dict[tuple, dict[int, dict[int, float]]] = {}
+    failed = {(tuple(r[n] for n in swept), r["seed"]) for r in metrics + finals if r.get("failed")}
+    for r in metrics + finals:
+        key = tuple(r[n] for n in swept)
+        if (key, r["seed"]) in failed or r.get("eval_return") is None:
             continue
-        arm, stages, overrides = ARMS[run_dir.name]
-        meta = runlog.read_config(run_dir)
-        walls = figures_report.job_walls(run_dir)
-        for label, (x, mean, std, n) in plot.curves([run_dir]).items():
-            if not len(x):
-                continue
-            lam = float(label.split("gae_lambda=")[1].split(",")[0]) if "gae_lambda=" in label else 1.0
-            compare = figures_report.compare(label, x, mean, std, n, walls[: len(x)], figures_report.job_card(meta), (1, 1))
-            rows.append({"job": run_dir.name, "arm": arm, "overrides": overrides, "gae_lambda": lam, "seeds": n,
-                         "stages": stages, "stages_done": len(walls), "env_steps": int(x[-1]),
-                         "final": (float(mean[-1]), float(std[-1])), "at": compare["at"],
-                         "wall_s": float(walls[-1]), "card": figures_report.job_card(meta), "path": str(run_dir)})
-    return rows
+        steps = r["env_steps"] if r in finals else r.get("eval_env_steps", r["env_steps"])
+        groups.setdefault(key, {}).setdefault(r["seed"], {})[int(steps)] = float(r["eval_return"])
+    walls = figures_report.job_walls(run_dir) if metrics else np.zeros(0)
+    stages_done = len(walls)
+    out = []
+    for key, seeds in sorted(groups.items()):
+        at = {t: [seeds[s][t] for s in sorted(seeds) if t in seeds[s]] for t in AT}
+        finals_ok = len(at[TARGET_STEPS]) == len(config["seeds"])
+        out.append({"job": run_dir.name, "arm": ARMS.get(run_dir.name, (run_dir.name,))[0],
+                    "setting": dict(zip(swept, key)), "seeds": len(config["seeds"]), "at": at,
+                    "stages": config["stages"], "stages_done": stages_done,
+                    "finished": finals_ok and stages_done == config["stages"],
+                    "wall_s": float(walls[-1]) if stages_done else None, "card": figures_report.job_card(meta)})
+    return out
+
+
+def arm_rows(root: Path) -> list[dict]:
+    """:func:`setting_rows` of every search job folder under ``root``."""
+    return [row for d in jobs.figure_dirs(root, "h1000-search") if (d / "metrics.jsonl").exists()
+            for row in setting_rows(d)]
 
 
 def choose(root: Path) -> dict:
-    """The search's row (:func:`arm_rows`) with the highest final mean return, of the arms that reached 200k."""
-    rows = [r for r in arm_rows(root) if r["env_steps"] >= 0.9 * figures_report.COMPARE_AT[-1]]
+    """The search's setting with the highest mean return at :data:`TARGET_STEPS` over its seeds, once every
+    setting under ``root`` has finished (:func:`setting_rows`); ``SystemExit`` naming the unfinished ones
+    otherwise. Returns what :data:`experiments.jobs.CHOICE_FILE` holds."""
+    rows = arm_rows(root)
     if not rows:
-        raise SystemExit(f"experiments: no arm of h1000-search under {root} has reached {figures_report.COMPARE_AT[-1]:,} steps")
-    return max(rows, key=lambda r: r["final"][0])
+        raise SystemExit(f"experiments: no search job under {root}")
+    if unfinished := [f"{r['job']} {r['setting']}" for r in rows if not r["finished"]]:
+        raise SystemExit(f"experiments: not every setting has finished at {TARGET_STEPS:,} steps with every seed: "
+                         + "; ".join(unfinished))
+    best = max(rows, key=lambda r: np.mean(r["at"][TARGET_STEPS]))
+    arm, stages, overrides = ARMS[best["job"]]
+    fixed = {**overrides, **{name: [value] for name, value in best["setting"].items()}}
+    returns = best["at"][TARGET_STEPS]
+    return {"arm": arm, "job": best["job"], "stages": stages, "overrides": fixed,
+            "search": {"seeds": list(jobs.SEARCH_SEEDS), "returns": returns, "mean": float(np.mean(returns)),
+                       "std": float(np.std(returns)), "settings_compared": len(rows)}}
 
 
-def heldout_jobs(choice: dict) -> list[tuple[str, int, dict]]:
-    """``(job, stages, overrides)`` of the held-out runs: the chosen arm at its lambda, then the paper preset."""
-    arm, stages, overrides = ARMS[choice["job"]]
-    chosen = {**jobs.H1000, "eval_with_collect": True, **overrides, "gae_lambda": (choice["gae_lambda"],)}
-    return [(f"h1000h-{arm}-lambda{choice['gae_lambda']:g}", stages, chosen), ("h1000h-paper", 8, dict(jobs.H1000))]
+def _cell(values: list[float], n: int) -> str:
+    if not values:
+        return "not reached"
+    seeds = "" if len(values) == n else f" ({len(values)} seeds)"
+    return f"{np.mean(values):,.0f} +- {np.std(values):,.0f}{seeds}"
 
 
-def heldout(root: Path, budget: float, paper: bool = True) -> int:
-    """Trains :func:`heldout_jobs` of the choice under ``root`` on :data:`HELDOUT_SEEDS`, resuming, until ``budget`` s;
-    without ``paper``, the chosen arm alone."""
-    from olbo_jax import config as cfg
-
-    choice_path = root / CHOICE_FILE
-    if choice_path.exists():  # a resumed call keeps the first call's choice
-        choice = json.loads(choice_path.read_text())
-    else:
-        choice = choose(root)
-        root.mkdir(parents=True, exist_ok=True)
-        choice_path.write_text(json.dumps({k: v for k, v in choice.items() if k != "path"}, indent=1) + "\n")
-    print(f"experiments: chosen {choice['job']} at gae_lambda {choice['gae_lambda']:g}: "
-          f"{choice['final'][0]:.1f} +- {choice['final'][1]:.1f} on seeds 0-4", file=sys.stderr)
-    return runner.train_jobs(
-        [(name, cfg.make_config("halfcheetah", "l1-mb-trpo", "paper", seeds=HELDOUT_SEEDS, stages=stages, **overrides))
-         for name, stages, overrides in heldout_jobs(choice)[: None if paper else 1]], root, budget)
-
-
-def _cells(at: list[dict]) -> str:
-    cells = []
-    for a in at:
-        cells.append("not reached" if a["return"] is None else
-                     f"{a['return'][0]:.1f} +- {a['return'][1]:.1f} ({a['wall_s']:.0f})")
-    return " | ".join(cells)
+def _setting(setting: dict) -> str:
+    return ", ".join(f"{k}={v:g}" for k, v in setting.items()) or "-"
 
 
 def search_table(rows: list[dict]) -> str:
-    """Every arm of the search, best final return first."""
-    head = ("| arm | lambda | seeds | " + " | ".join(f"return at {t // 1000}k (wall s)" for t in figures_report.COMPARE_AT)
-            + " | stages | job wall s | card |")
-    lines = [head, "|" + "---|" * (6 + len(figures_report.COMPARE_AT))]
-    for r in sorted(rows, key=lambda r: -r["final"][0]):
-        lines.append(f"| {r['arm']} | {r['gae_lambda']:g} | {r['seeds']} | {_cells(r['at'])} | "
-                     f"{r['stages_done']}/{r['stages']} | {r['wall_s']:.0f} | {r['card']} |")
+    """Every setting of the search, best mean at 200k first (unfinished ones last)."""
+    head = "| arm | setting | " + " | ".join(f"at {t // 1000}k" for t in AT) + " | stages | job wall s | card |"
+    lines = [head, "|" + "---|" * (5 + len(AT))]
+    key = lambda r: (not r["finished"], -np.mean(r["at"][TARGET_STEPS]) if r["at"][TARGET_STEPS] else 0.0)  # noqa: E731
+    for r in sorted(rows, key=key):
+        wall = "-" if r["wall_s"] is None else f"{r['wall_s']:.0f}"
+        lines.append(f"| {r['arm']} | {_setting(r['setting'])} | " + " | ".join(_cell(r["at"][t], r["seeds"]) for t in AT)
+                     + f" | {r['stages_done']}/{r['stages']} | {wall} | {r['card']} |")
     return "\n".join(lines) + "\n"
 
 
 def heldout_rows(root: Path) -> list[dict]:
-    """The held-out jobs' curves under ``root`` as :func:`experiments.report.compare` rows, then Brax SAC's."""
-    from olbo_jax import plot, runlog
+    """:func:`setting_rows` of the held-out job folders under ``root`` (one setting each)."""
+    return [row for d in jobs.figure_dirs(root, "h1000-heldout") if (d / "metrics.jsonl").exists()
+            for row in setting_rows(d)]
 
-    out = []
-    for run_dir in jobs.figure_dirs(root, "h1000-heldout"):
-        if not (run_dir / "metrics.jsonl").exists():
-            continue
-        walls = figures_report.job_walls(run_dir)
-        card = figures_report.job_card(runlog.read_config(run_dir))
-        for label, (x, mean, std, n) in plot.curves([run_dir]).items():
-            out.append(dict(figures_report.compare(f"{run_dir.name}: {label}", x, mean, std, n, walls[: len(x)], card, (1, 1)),
-                            final=(float(mean[-1]), float(std[-1]), n, int(x[-1]))))
-    return out
+
+def heldout_test(rows: list[dict]) -> str:
+    """The choice against the paper preset on the held-out seeds at each of :data:`AT`: Welch's test."""
+    by_job = {r["job"]: r for r in rows}
+    paper = by_job.get("h1000h-paper")
+    chosen = [r for r in rows if r["job"] != "h1000h-paper"]
+    if paper is None or not chosen:
+        return ""
+    lines = ["| at | choice | paper preset | difference | Welch p |", "|---|---|---|---|---|"]
+    for t in AT:
+        a, b = chosen[0]["at"][t], paper["at"][t]
+        tested = figures_report.welch((np.mean(a), np.std(a), len(a)), (np.mean(b), np.std(b), len(b))) if a and b else None
+        p = "-" if tested is None else f"{tested[1]:.3g}"
+        diff = f"{np.mean(a) - np.mean(b):,.0f}" if a and b else "-"
+        lines.append(f"| {t // 1000}k | {_cell(a, chosen[0]['seeds'])} | {_cell(b, paper['seeds'])} | {diff} | {p} |")
+    return "\n".join(lines) + "\n"
 
 
 def report(root: Path, results: Path) -> str:
-    """``sample-efficiency.md`` (the search's table, the held-out table, the chosen-vs-paper test) and the
-    held-out figure under ``results``."""
+    """``sample-efficiency.md`` (the search's table, the held-out table and test) and the held-out figure
+    beside Brax SAC's under ``results``."""
     from olbo_jax import plot
 
     results.mkdir(parents=True, exist_ok=True)
-    text = ["## Search (seeds 0-4)", "", search_table(arm_rows(root))]
+    text = [f"## Search (seeds {jobs.SEARCH_SEEDS[0]}-{jobs.SEARCH_SEEDS[-1]})", "", search_table(arm_rows(root))]
     held = heldout_rows(root)
     if held:
-        text += ["## Held out (seeds 100-104)", "", figures_report.compare_table(held)]
-        if len(held) >= 2:
-            (a, b) = held[0], held[1]
-            tested = figures_report.welch(a["final"][:3], b["final"][:3])
-            p = None if tested is None else tested[1]
-            text.append(f"{a['curve']} vs {b['curve']} at {a['final'][3]:,} / {b['final'][3]:,} steps: difference "
-                        f"{a['final'][0] - b['final'][0]:.1f}, Welch p = {'-' if p is None else f'{p:.3f}'}\n")
+        text += [f"## Held out (seeds {jobs.HELDOUT_SEEDS[0]}-{jobs.HELDOUT_SEEDS[-1]})", "", search_table(held),
+                 heldout_test(held)]
         dirs = [d for d in jobs.figure_dirs(root, "h1000-heldout") if (d / "metrics.jsonl").exists()]
         sac = {k: v for k, v in figures_report.sac_curve(root).items() if k == figures_report.SAC_LABEL}
         plot.plot_runs(dirs, output=results / "sample-efficiency-halfcheetah.png", extra=sac)
@@ -149,18 +163,17 @@ def report(root: Path, results: Path) -> str:
 
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("what", choices=["choose", "heldout", "report"])
+    p.add_argument("what", choices=["choose", "report"])
     p.add_argument("--root", type=Path, default=Path("experiments/runs"))
     p.add_argument("--results", type=Path, default=Path("experiments/results"))
-    p.add_argument("--budget", type=float, default=540.0, help="seconds; stops at a stage boundary after it")
-    p.add_argument("--no-paper", action="store_true", help="heldout: the chosen arm alone, not the paper preset after it")
+    p.add_argument("--choice-file", type=Path, default=jobs.CHOICE_FILE, help="choose: where the choice is written")
     args = p.parse_args(argv)
     if args.what == "choose":
         choice = choose(args.root)
-        print(json.dumps({k: v for k, v in choice.items() if k != "path"}))
+        args.choice_file.write_text(json.dumps(choice, indent=1) + "\n")
+        print(f"experiments: chose {choice['job']} {choice['overrides']}: {choice['search']['mean']:.1f} +- "
+              f"{choice['search']['std']:.1f} at {TARGET_STEPS:,} steps -> {args.choice_file}", file=sys.stderr)
         return 0
-    if args.what == "heldout":
-        return heldout(args.root, args.budget, paper=not args.no_paper)
     print(report(args.root, args.results))
     return 0
 

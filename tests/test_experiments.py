@@ -88,10 +88,11 @@ def test_every_job_of_every_figure_is_a_valid_paper_config(tmp_path, monkeypatch
     # the jobs that ran before block CG became the default keep the shared CG they ran with
     assert not any(configs[n].olbo_block_cg for n in ("fig1-halfcheetah-olbo", "fig1-swimmer-olbo", "h1000-olbo"))
     assert configs["h1000-olbo-block-cg"].olbo_block_cg and configs["h1000-olbo-block-cg"].episode_length == 1000
-    # the sample-efficiency search: seeds 0-4 only (100-104 are held out), every arm at 1000-step episodes
+    # the sample-efficiency search: seeds 0-7 only (100-109 are held out), every arm at 1000-step episodes
+    # and exactly 200k steps
     search = [configs[name] for name, *_ in jobs.FIGURES["h1000-search"]]
-    assert {(c.seeds, c.gae_lambda, c.episode_length, c.eval_with_collect) for c in search} == {
-        ((0, 1, 2, 3, 4), (0.95, 1.0), 1000, True)}
+    assert {(c.seeds, c.episode_length, c.eval_with_collect) for c in search} == {(tuple(range(8)), 1000, True)}
+    assert {stages * c.episodes_per_stage * c.episode_length for c, (*_, stages, _) in zip(search, jobs.FIGURES["h1000-search"])} == {200_000}
     # olbo-720k: each method's Figure 1 seeds split over three jobs of the paper's 24 stages, none in two
     parts = {name: configs[name] for name, *_ in jobs.FIGURES["olbo-720k"]}
     assert sorted((c.olbo_block_cg, c.seeds) for c in parts.values()) == [
@@ -384,40 +385,68 @@ def test_report_reads_jobs_flat_or_by_experiment_and_card_but_not_replications(t
         "fig1-swimmer-mb-trpo", "figure1-swimmer/cpu-2026-01-01/fig1-swimmer-mf-trpo"]
 
 
-def test_the_search_chooses_on_seeds_0_4_and_holds_out_100_104(tmp_path, monkeypatch):
-    """``choose`` takes the (arm, lambda) curve with the best mean at 200k; ``heldout`` trains that arm at that
-    lambda, then the paper preset, on seeds 100-104 only, and keeps its first choice on a resumed call."""
+def _fake_search_run(root, name, stages, overrides, score, seeds, step=25_000):
+    """A search job folder as ``olbo train`` leaves it with ``eval_with_collect``: row k evaluates the policy
+    trained on k stages (``eval_env_steps``), ``final_eval.jsonl`` the final policy after ``stages`` stages;
+    every run scores ``score(steps, row)``."""
+    import json
+
+    from olbo_jax import config as cfg
+
+    config = cfg.make_config("halfcheetah", "l1-mb-trpo", "paper", seeds=seeds, stages=stages, **overrides)
+    d = root / name
+    d.mkdir(parents=True)
+    (d / "config.json").write_text(json.dumps({"config": config.to_json(), "sweepable": list(cfg.SWEEPABLE)}))
+    step = config.episodes_per_stage * config.episode_length
+    rows = [{**r, "stage": k, "env_steps": step * (k + 1), "eval_env_steps": step * k,
+             "eval_return": score(step * k, r), "time_stage": 1.0} for k in range(stages) for r in cfg.sweep_runs(config)]
+    finals = [{**r, "stage": stages, "env_steps": step * stages, "eval_return": score(step * stages, r)}
+              for r in cfg.sweep_runs(config)]
+    (d / "metrics.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))
+    (d / "final_eval.jsonl").write_text("".join(json.dumps(r) + "\n" for r in finals))
+    return d
+
+
+def test_the_search_chooses_at_200k_on_seeds_0_7_only_when_every_setting_finished(tmp_path):
+    """``choose`` takes the setting (arm and swept values) with the best mean final return at exactly 200k
+    over seeds 0-7, refuses while any setting is unfinished or lost a seed, and writes the choice that the
+    held-out jobs read: the paper preset and the chosen setting on seeds 100-109, under one protocol."""
     import json
 
     from experiments import sample_efficiency as se
-    from olbo_jax import train
+    from olbo_jax import config as cfg
 
     root = tmp_path / "runs"
-    best = "h1000s-batch40k"
-    for name, env, algo, seeds, _, overrides in jobs.FIGURES["h1000-search"]:
-        # every arm scores its run index; the best arm's lambda-0.95 runs (runs 0-4) score 100 more
-        _fake_run(root, name, env, algo, preset="paper", seeds=tuple(range(seeds)), step=100_000,
-                  returns=lambda k, r, name=name: k * (1.0 + r["run"] + 100.0 * (name == best and r["gae_lambda"] == 0.95)),
-                  **overrides)
+    best = "h1000s-r1-b40k-i300-val"
+    for name, _, _, seeds, stages, overrides in jobs.FIGURES["h1000-search"]:
+        assert seeds == tuple(range(8))
+        # every run scores its seed times the steps (in 1000s); the best arm's fraction-0.7 runs 100 more
+        _fake_search_run(root, name, stages, overrides, seeds=seeds,
+                         score=lambda t, r, name=name: t / 1000 * (1.0 + r["seed"]) + 100.0 * (
+                             name == best and r.get("trpo_validation_fraction") == 0.7))
+    rows = se.arm_rows(root)
+    assert len(rows) == 4 + 2 + 2 + 2 and all(r["finished"] for r in rows)
     choice = se.choose(root)
-    assert (choice["job"], choice["gae_lambda"], choice["env_steps"]) == (best, 0.95, 200_000)
-    assert choice["final"][0] == pytest.approx(3.0 + 100.0)  # stage 1, runs 0-4: mean of 1 + run + 100
-    trained = []
-    monkeypatch.setattr(train, "train", lambda config, out, **kw: trained.append((out.name, config)) or 0)
-    assert se.heldout(root, budget=60) == 0
-    (chosen_name, chosen), (paper_name, paper) = trained
-    assert chosen_name == "h1000h-batch40k-lambda0.95" and paper_name == "h1000h-paper"
-    assert chosen.seeds == paper.seeds == se.HELDOUT_SEEDS
-    assert (chosen.gae_lambda, chosen.trpo_batch_size, chosen.episode_length, chosen.eval_with_collect) == ((0.95,), 40_000, 1000, True)
-    assert (paper.gae_lambda, paper.trpo_batch_size, paper.episode_length, paper.eval_with_collect) == ((1.0,), 4000, 1000, False)
-    # a second call keeps the recorded choice even if the search's folders changed since
-    saved = json.loads((root / se.CHOICE_FILE).read_text())
-    assert saved["job"] == best
-    (root / se.CHOICE_FILE).write_text(json.dumps(dict(saved, job="h1000s-base", gae_lambda=1.0)))
-    trained.clear()
-    se.heldout(root, budget=60)
-    assert trained[0][0] == "h1000h-base-lambda1"
-    # the report has a row per (arm, lambda), best first
-    text = se.report(root, tmp_path / "results")
-    rows = [line for line in text.splitlines() if line.startswith("| batch") or line.startswith("| base")]
-    assert len(rows) == 2 * len(jobs.FIGURES["h1000-search"]) and rows[0].startswith("| batch40k | 0.95 |")
+    assert (choice["job"], choice["overrides"]["trpo_validation_fraction"]) == (best, [0.7])
+    assert choice["overrides"]["trpo_iters_per_stage"] == 300 and choice["search"]["seeds"] == list(range(8))
+    assert choice["search"]["mean"] == pytest.approx(200.0 * (1.0 + 3.5) + 100.0)  # seeds 0-7 at 200k steps
+    # the held-out jobs read the committed choice: the paper preset, then the choice, both on seeds 100-109
+    choice_file = tmp_path / "choice.json"
+    choice_file.write_text(json.dumps(choice))
+    (paper, env, algo, seeds, stages, protocol), chosen = jobs.heldout_jobs(choice_file)
+    assert paper == "h1000h-paper" and seeds == chosen[3] == tuple(range(100, 110))
+    made = cfg.make_config(env, algo, "paper", seeds=seeds, stages=chosen[4], **chosen[5])
+    base = cfg.make_config(env, algo, "paper", seeds=seeds, stages=stages, **protocol)
+    assert (made.trpo_validation_fraction, made.trpo_iters_per_stage, made.gae_lambda) == ((0.7,), 300, (0.95,))
+    assert (base.trpo_validate_every, base.trpo_iters_per_stage, base.gae_lambda) == (0, 100, (1.0,))
+    assert made.eval_with_collect and base.eval_with_collect and made.episode_length == base.episode_length == 1000
+    assert jobs.heldout_jobs(tmp_path / "absent.json") == [jobs.heldout_jobs(choice_file)[0]]
+    # every setting in the report's table, the best first
+    table = se.search_table(rows).splitlines()[2:]
+    assert len(table) == len(rows) and table[0].startswith("| r1-b40k-i300-val | trpo_validation_fraction=0.7 |")
+    # a setting that lost a seed (a failed run) or stopped short is not comparable: no choice is made
+    failed = root / best / "final_eval.jsonl"
+    lines = failed.read_text().splitlines()
+    failed.write_text("\n".join([json.dumps({**json.loads(lines[0]), "failed": True}), *lines[1:]]) + "\n")
+    with pytest.raises(SystemExit, match="not every setting has finished"):
+        se.choose(root)
