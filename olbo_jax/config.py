@@ -34,6 +34,7 @@ from olbo_jax.dynamics.loss import NORMS
 # the built-in algorithms (olbo_jax.algorithms; algorithms.names() lists any registered since); each
 # algorithm's model-loss norm is its spec's (AlgorithmSpec.model_norm, read by Config.model_losses)
 ALGOS = algorithms.names()
+VALUE_FNS = ("linear", "mlp")  # Config.value_fn: rllab's linear feature baseline, or olbo_jax.value_fn's MLP
 MODEL_LOSSES = NORMS  # the model loss norms, in the order HParams.model_loss indexes (olbo_jax.dynamics.loss)
 
 # what each preset is for (``olbo train --help``). A preset is declared by its line here and its values
@@ -183,6 +184,16 @@ class Config:
         "acceptable) or batched (all max-backtracks candidates in one vmapped pass, the first acceptable taken: "
         "no loop, more arithmetic; the reported surrogate and KL may differ in their last bits)")
 
+    # the value function of the policy's advantages (olbo_jax.value_fn; issue #85): every algorithm's TRPO batch
+    value_fn: str = _field(
+        "linear", "the value function of the policy's advantages: linear (rllab's linear feature baseline, fitted to "
+        "returns that stop at a trajectory's end) or mlp (an MLP V(s) fitted by Adam to TD(lambda) targets, whose GAE "
+        "bootstraps V(next obs) at each trajectory's time limit: imagined rollouts then optimise the return beyond "
+        "imagine-horizon; SLBO runs it with gae-lambda 0.95)")
+    value_hidden: tuple[int, ...] = _field((64, 64), "value-fn mlp: the value function's tanh hidden layer sizes")
+    value_fit_steps: int = _field(20, "value-fn mlp: full-batch Adam steps fitting V to each TRPO batch, after its "
+                                  "TRPO step", range=_POSITIVE)
+
     # OLBO (section 5, appendix E.1): warm start, then the alternation of model steps and joint TRPO steps.
     # smoke: OLBO reaches its joint phase at the second stage
     warmup_stages: int = _field(3, 'olbo: stages of L1-MB-TRPO before the joint phase ("9e4 steps", section 5)',
@@ -230,6 +241,7 @@ class Config:
     # 0.1 = sqrt(max_kl): the KL of one TRPO step
     trpo_validation_fraction: tuple[float, ...] = _sweepable(
         0.7, "the fraction of members that must improve at each validation (trpo-validate-every; ME-TRPO: 0.7)", _UNIT)
+    value_lr: tuple[float, ...] = _sweepable(1e-3, "value-fn mlp: the value function's Adam learning rate", _ABOVE_0)
     kl_radius: tuple[float, ...] = _sweepable(0.1, "delta of eqs. (4.3), (4.8): the trust region's radius", _ABOVE_0)
     dg_coef: tuple[float, ...] = _sweepable(0.0, "weight of D^G in the model loss (the paper: 1e-3); 0 is off",
                                             _AT_LEAST_0)
@@ -441,7 +453,7 @@ def make_config(env: str, algo: str, preset: str = "paper", **overrides: Any) ->
     for name in (*SWEEPABLE, "model_loss"):
         if name in values and not isinstance(values[name], (tuple, list)):
             values[name] = (values[name],)
-    for name in ("seeds", "model_hidden", "policy_hidden", "dg_critic_hidden", "model_loss", *SWEEPABLE):
+    for name in ("seeds", "model_hidden", "policy_hidden", "dg_critic_hidden", "value_hidden", "model_loss", *SWEEPABLE):
         if name in values:
             values[name] = tuple(values[name])
     try:
@@ -494,11 +506,12 @@ def validate(config: Config) -> None:
     _require(len(set(config.seeds)) == len(config.seeds), "seeds", "seeds must be distinct")
     for s in config.seeds:
         _require(isinstance(s, int) and not isinstance(s, bool) and 0 <= s < 2**31, "seeds", f"seeds are integers in [0, 2^31), got {s!r}")
-    for name in ("model_hidden", "policy_hidden", "dg_critic_hidden"):
+    for name in ("model_hidden", "policy_hidden", "dg_critic_hidden", "value_hidden"):
         sizes = getattr(config, name)
         _require(len(sizes) > 0 and all(isinstance(h, int) and h > 0 for h in sizes), name, f"positive layer sizes, got {sizes}")
     _require(config.imagine_member in ("random", "fixed"), "imagine_member", "one of random, fixed")
     _require(config.trpo_line_search in ("sequential", "batched"), "trpo_line_search", "one of sequential, batched")
+    _require(config.value_fn in VALUE_FNS, "value_fn", f"one of {', '.join(VALUE_FNS)}, got {config.value_fn!r}")
     _require(
         config.olbo_trpo_iters_per_stage % config.olbo_trpo_steps == 0,
         "olbo_trpo_iters_per_stage",

@@ -64,8 +64,10 @@ def joint_step(s: Setup, state: TrainState, hp: HParams, start: jax.Array, key: 
     """OLBO's step of :func:`olbo_jax.policy_phases.imagined_iteration`: one TRPO step of ``pi~ = (pi, M)``
     jointly (appendix E.1) on a fresh batch of its own rollouts from ``start`` ``[B, obs_dim]``.
 
-    rllab's order, as :func:`olbo_jax.policy.trpo_batch_update`: advantages from the baseline fitted on the
-    previous batch, the step, then the baseline refitted to this batch. ``policy_ref`` is ``pi_k``, the
+    rllab's order, as :func:`olbo_jax.policy.trpo_batch_update`: advantages from the value function fitted on
+    the previous batch, the step, then the value function refitted to this batch (the linear baseline, or
+    with ``value_fn`` mlp the MLP ``V``, its GAE bootstrapped at the imagined horizon:
+    :func:`olbo_jax.policy_phases.refit`). ``policy_ref`` is ``pi_k``, the
     centre of the optional neighbourhood ``d_KL(pi, pi_k) <= kl_radius`` of eq. (4.3).
     """
     params = augmented.AugmentedParams(state.policy, state.model.params, state.model_log_std)
@@ -75,7 +77,7 @@ def joint_step(s: Setup, state: TrainState, hp: HParams, start: jax.Array, key: 
         horizon=s.config.imagine_horizon, member_mode=s.config.imagine_member, obs_bound=hp.imagine_obs_bound,
         unroll=s.config.imagine_unroll,
     )
-    features, _, adv, returns = policy_phases.advantages(s, state, hp, batch)
+    features, values, adv, returns = policy_phases.advantages(s, state, hp, batch)
     new, trpo_state, info = augmented.trpo_step(
         s.joint_optimizer, state.trpo_state, params, state.obs_norm, normaliser, batch, member, adv,
         hparams=policy_phases.trpo_hparams(hp), policy_ref=policy_ref if s.config.olbo_policy_kl else None,
@@ -84,9 +86,11 @@ def joint_step(s: Setup, state: TrainState, hp: HParams, start: jax.Array, key: 
     policy_kl, model_kl = augmented.kl_parts(params, new, state.obs_norm, normaliser, batch.obs, batch.action, member)
     state = state.replace(
         policy=new.policy, model=state.model.replace(params=new.model), model_log_std=new.model_log_std,
-        baseline=pol.baseline_fit(features, returns), trpo_state=trpo_state,
+        trpo_state=trpo_state,
     )
+    state = policy_phases.refit(s, state, hp, features, returns)
     metrics = {
+        **policy_phases.value_metrics(state, pol.explained_variance(values, returns)),
         "olbo_policy_kl": policy_kl,
         "olbo_model_kl": model_kl,
         "olbo_policy_dkl": jnp.sqrt(jnp.maximum(  # d_KL(pi, pi_k) of eq. (4.3); rounding can make the KL -0

@@ -25,6 +25,7 @@ from olbo_jax import discrepancy
 from olbo_jax import dynamics
 from olbo_jax import policy as pol
 from olbo_jax import rollout
+from olbo_jax import value_fn
 from olbo_jax.config import HParams
 from olbo_jax.train_state import Metrics, Setup, TrainState, split
 
@@ -65,6 +66,9 @@ def init(s: Setup, key: jax.Array) -> TrainState:
         if s.use_dg
         else None
     )
+    # V's key is folded out of the policy's: the run's stream stays the linear baseline's
+    value = (value_fn.value_init(jax.random.fold_in(k_policy, 1), env.observation_size, config.value_hidden)
+             if config.value_fn == "mlp" else None)
     return TrainState(
         policy=params,
         obs_norm=pol.normaliser_init(env.observation_size),
@@ -77,6 +81,7 @@ def init(s: Setup, key: jax.Array) -> TrainState:
         env_steps=jnp.zeros((), jnp.int32),
         model_log_std=log_std,
         critic=critic,
+        value=value,
     )
 
 
@@ -112,6 +117,7 @@ def collect(s: Setup, state: TrainState, hp: HParams, stage: jax.Array | None = 
         buffer=buffer_lib.add(state.buffer, rollout.flatten(rollout.stored(batch))),
         obs_norm=norm,
         policy=pol.rebase_normaliser(state.policy, state.obs_norm, norm),
+        value=pol.rebase_value(state.value, state.obs_norm, norm),
         env_steps=state.env_steps + batch.reward.size,
     )
     return state, metrics

@@ -15,9 +15,11 @@ unbiased policy gradient of the same return rllab optimised, with lower variance
 "Clipped Action Policy Gradient"). The KL of two censored Gaussians is at most that of the Gaussians
 (data processing), so the Gaussian :func:`kl` that TRPO constrains stays a valid, conservative radius.
 
-Baseline: rllab's ``LinearFeatureBaseline``, not an MLP fitted with optax. It is what rllab's TRPO ran with
-(so "TRPO as in rllab", E.4.3, holds), it is fitted in closed form (no optimiser state, no epochs, no
-learning rate to sweep) and it is cheap inside one jitted stage vmapped over seeds.
+Baseline: rllab's ``LinearFeatureBaseline`` by default. It is what rllab's TRPO ran with (so "TRPO as in
+rllab", E.4.3, holds), it is fitted in closed form (no optimiser state, no epochs, no learning rate to sweep)
+and it is cheap inside one jitted stage vmapped over seeds. ``value_fn = "mlp"`` replaces it with an MLP
+``V(s)`` fitted by Adam, whose GAE bootstraps each trajectory's time limit (:mod:`olbo_jax.value_fn`);
+:func:`advantages`, :func:`refit` and :func:`trpo_batch_update` serve both.
 """
 
 from __future__ import annotations
@@ -32,6 +34,7 @@ from flax import struct
 from jax.scipy.special import log_ndtr
 
 from olbo_jax import trpo as trpo_lib
+from olbo_jax import value_fn
 
 MIN_LOG_STD = math.log(1e-6)  # rllab's GaussianMLPPolicy min_std
 _LOG_2PI = math.log(2.0 * math.pi)
@@ -292,9 +295,24 @@ def explained_variance(pred: jax.Array, target: jax.Array) -> jax.Array:
 
 
 # --- rllab's batch step: advantages, TRPO, baseline ------------------------------------------------
+def value_inputs(norm: ObsNormaliser, obs: jax.Array, value=None) -> jax.Array:
+    """What the value function reads of ``obs [..., T, obs_dim]`` under ``norm``: rllab's
+    :func:`baseline_features` of the normalised observation, or with ``value`` (a
+    :class:`olbo_jax.value_fn.ValueState`: ``value_fn = "mlp"``) that observation itself."""
+    h = (obs - norm.mean) / norm.std
+    return h if value is not None else baseline_features(h)
+
+
+def rebase_value(value, old: ObsNormaliser, new: ObsNormaliser):
+    """The MLP value function for inputs normalised by ``new`` (:func:`olbo_jax.value_fn.rebase`: ``V`` of each
+    raw state unchanged), as :func:`rebase_normaliser` is for the policy; ``None`` (the linear baseline, refitted
+    on fresh features every batch) stays ``None``."""
+    return None if value is None else value_fn.rebase(value, old.mean, old.std, new.mean, new.std)
+
+
 def advantages(
     norm: ObsNormaliser, baseline: jax.Array, batch, *, discount: jax.Array | float, gae_lambda: jax.Array | float,
-    fused_gae: bool = False,
+    fused_gae: bool = False, value=None,
 ) -> tuple[jax.Array, jax.Array, jax.Array, jax.Array]:
     """rllab's targets of a batch ``[N, T, ...]`` (a :class:`olbo_jax.rollout.Transition`, real or imagined):
     ``(baseline features, values, normalised GAE advantages, discounted returns)``, leaves ``[N, T, ...]``.
@@ -303,8 +321,19 @@ def advantages(
     advantages, so a batch's baseline never saw its own returns. ``fused_gae`` (static): the advantages and
     the returns in one scan (:func:`olbo_jax.trpo.gae_and_returns`, half the loop trips), each element
     computed as apart; inside a whole program XLA may fuse it differently (last bits).
+
+    With ``value`` (a :class:`olbo_jax.value_fn.ValueState`, ``value_fn = "mlp"``; ``baseline`` then unread):
+    ``(normalised observations, V, normalised GAE advantages, TD(lambda) targets)``, the GAE bootstrapped with
+    ``V(next_obs)`` at each trajectory's time limit (:func:`olbo_jax.value_fn.advantages`; ``fused_gae`` has no
+    second scan to fuse there).
     """
-    features = baseline_features((batch.obs - norm.mean) / norm.std)
+    features = value_inputs(norm, batch.obs, value)
+    if value is not None:
+        values, adv, targets = value_fn.advantages(
+            value, features, value_inputs(norm, batch.next_obs, value), batch.reward, batch.done,
+            discount=discount, gae_lambda=gae_lambda,
+        )
+        return features, values, trpo_lib.normalise_advantages(adv), targets
     values = baseline_predict(baseline, features)
     if fused_gae:
         adv, returns = trpo_lib.gae_and_returns(batch.reward, values, batch.done, discount=discount, gae_lambda=gae_lambda)
@@ -312,6 +341,19 @@ def advantages(
         adv = trpo_lib.gae_advantages(batch.reward, values, batch.done, discount=discount, gae_lambda=gae_lambda)
         returns = trpo_lib.discounted_returns(batch.reward, batch.done, discount=discount)
     return features, values, trpo_lib.normalise_advantages(adv), returns
+
+
+def refit(baseline: jax.Array, value, features: jax.Array, targets: jax.Array, *,
+          baseline_reg: jax.Array | float = 1e-5, value_lr: jax.Array | float = 1e-3, value_fit_steps: int = 20):
+    """The value function fitted to this batch, after its TRPO step (rllab's order): ``-> (baseline, value)``.
+
+    ``features``, ``targets``: :func:`advantages`' first and last outputs (under the normaliser now in use).
+    The linear baseline (``value`` ``None``): :func:`baseline_fit`; the MLP: ``value_fit_steps`` (static) Adam
+    steps at ``value_lr`` (:func:`olbo_jax.value_fn.fit`), the baseline left as it is.
+    """
+    if value is None:
+        return baseline_fit(features, targets, baseline_reg), None
+    return baseline, value_fn.fit(value, features, targets, learning_rate=value_lr, steps=value_fit_steps)[0]
 
 
 def trpo_batch_update(
@@ -326,6 +368,8 @@ def trpo_batch_update(
     update_normaliser: bool = False,
     baseline_reg: jax.Array | float = 1e-5,
     fused_gae: bool = False,
+    value_lr: jax.Array | float = 1e-3,
+    value_fit_steps: int = 20,
 ):
     """One TRPO step of the policy on a batch ``[N, T, ...]``, rllab's ``BatchPolopt.train`` body: the one
     batch update of MB-TRPO's imagined batches and MF-TRPO's real ones.
@@ -334,17 +378,20 @@ def trpo_batch_update(
     executed, clipped actions, as real episodes do; imagined batches store the Gaussian samples); with
     ``update_normaliser`` (MF-TRPO: a real batch) the batch's observations are folded into ``obs_norm``
     and the policy rebased (:func:`rebase_normaliser`, the policy unchanged); last, the baseline refitted
-    to this batch's discounted returns, on the features under the normaliser now in use.
+    to this batch's discounted returns, on the features under the normaliser now in use (:func:`refit`; with
+    ``state.value``, the MLP value function: rebased with the policy, then fitted to the batch's TD(lambda)
+    targets by ``value_fit_steps`` Adam steps at ``value_lr``).
 
     Args:
-      state: any ``flax.struct`` dataclass with fields ``policy``, ``obs_norm``, ``baseline`` and
-        ``trpo_state`` (the stage's :class:`olbo_jax.train_state.TrainState`); only those change.
+      state: any ``flax.struct`` dataclass with fields ``policy``, ``obs_norm``, ``baseline``, ``value``
+        (``None`` for the linear baseline) and ``trpo_state`` (the stage's
+        :class:`olbo_jax.train_state.TrainState`); only those change.
     Returns:
       ``(state, TRPOInfo, explained variance of the values)``.
     """
-    norm = state.obs_norm
+    norm, value = state.obs_norm, state.value
     features, values, adv, returns = advantages(
-        norm, state.baseline, batch, discount=discount, gae_lambda=gae_lambda, fused_gae=fused_gae
+        norm, state.baseline, batch, discount=discount, gae_lambda=gae_lambda, fused_gae=fused_gae, value=value
     )
     surrogate_fn, kl_fn = trpo_objectives(state.policy, norm, batch.obs, batch.action, adv, clipped_actions=clipped_actions)
     params, trpo_state, info = optimizer.update(
@@ -353,8 +400,10 @@ def trpo_batch_update(
     if update_normaliser:
         new_norm = normaliser_update(norm, batch.obs)
         params = rebase_normaliser(params, norm, new_norm)
+        value = rebase_value(value, norm, new_norm)
         norm = new_norm
-        features = baseline_features((batch.obs - norm.mean) / norm.std)
-    baseline = baseline_fit(features, returns, baseline_reg)
-    state = state.replace(policy=params, obs_norm=norm, baseline=baseline, trpo_state=trpo_state)
+        features = value_inputs(norm, batch.obs, value)
+    baseline, value = refit(state.baseline, value, features, returns, baseline_reg=baseline_reg, value_lr=value_lr,
+                            value_fit_steps=value_fit_steps)
+    state = state.replace(policy=params, obs_norm=norm, baseline=baseline, value=value, trpo_state=trpo_state)
     return state, info, explained_variance(values, returns)

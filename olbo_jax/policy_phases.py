@@ -39,10 +39,26 @@ def trpo_hparams(hp: HParams) -> trpo_lib.TRPOHParams:
 
 
 def advantages(s: Setup, state: TrainState, hp: HParams, batch: rollout.Transition):
-    """:func:`olbo_jax.policy.advantages` of a batch ``[N, T, ...]`` under the run's normaliser and baseline:
-    ``(baseline features, values, normalised GAE advantages, discounted returns)``."""
+    """:func:`olbo_jax.policy.advantages` of a batch ``[N, T, ...]`` under the run's normaliser and value function:
+    ``(baseline features, values, normalised GAE advantages, discounted returns)`` (``value_fn`` mlp: the
+    normalised observations, ``V`` and the TD(lambda) targets, bootstrapped at the time limit)."""
     return pol.advantages(state.obs_norm, state.baseline, batch, discount=hp.discount, gae_lambda=hp.gae_lambda,
-                          fused_gae=s.config.trpo_fused_gae)
+                          fused_gae=s.config.trpo_fused_gae, value=state.value)
+
+
+def refit(s: Setup, state: TrainState, hp: HParams, features: jax.Array, targets: jax.Array) -> TrainState:
+    """The run's value function fitted to a batch's :func:`advantages` (``features``, ``targets``) after its
+    TRPO step, :func:`olbo_jax.policy.refit` with the run's settings (OLBO's joint step; MB-TRPO's and
+    MF-TRPO's :func:`batch_update` do the same inside :func:`olbo_jax.policy.trpo_batch_update`)."""
+    baseline, value = pol.refit(state.baseline, state.value, features, targets, value_lr=hp.value_lr,
+                                value_fit_steps=s.config.value_fit_steps)
+    return state.replace(baseline=baseline, value=value)
+
+
+def value_metrics(state: TrainState, explained_variance: jax.Array) -> Metrics:
+    """``value_explained_variance`` of a batch's values before the fit (rllab's diagnostic) with ``value_fn``
+    mlp; nothing with the linear baseline, whose rows stay as they were."""
+    return {} if state.value is None else {"value_explained_variance": explained_variance}
 
 
 def batch_update(s: Setup, state: TrainState, hp: HParams, batch: rollout.Transition, *, real: bool):
@@ -51,13 +67,15 @@ def batch_update(s: Setup, state: TrainState, hp: HParams, batch: rollout.Transi
 
     ``real``: a batch of real episodes (MF-TRPO), which stores the executed, clipped actions and updates the
     observation normaliser; an imagined batch stores the Gaussian samples themselves (the model sees them
-    clipped) and leaves the normaliser to the collection phase.
+    clipped) and leaves the normaliser to the collection phase. ``-> (state, TRPOInfo, metrics)``, the
+    metrics :func:`value_metrics`'.
     """
-    state, info, _ = pol.trpo_batch_update(
+    state, info, explained = pol.trpo_batch_update(
         state, batch, s.optimizer, discount=hp.discount, gae_lambda=hp.gae_lambda, trpo_hparams=trpo_hparams(hp),
-        clipped_actions=real, update_normaliser=real, fused_gae=s.config.trpo_fused_gae,
+        clipped_actions=real, update_normaliser=real, fused_gae=s.config.trpo_fused_gae, value_lr=hp.value_lr,
+        value_fit_steps=s.config.value_fit_steps,
     )
-    return state, info
+    return state, info, value_metrics(state, explained)
 
 
 def _trpo_metrics(info: trpo_lib.TRPOInfo) -> Metrics:
@@ -71,14 +89,14 @@ def _trpo_metrics(info: trpo_lib.TRPOInfo) -> Metrics:
 
 def policy_step(s: Setup, state: TrainState, hp: HParams, start: jax.Array, key: jax.Array):
     """MB-TRPO's step of :func:`imagined_iteration`: the policy's imagined batch ``[B, T, ...]`` from
-    ``start`` ``[B, obs_dim]`` (E.4.3), then :func:`batch_update` on it; ``-> (state, batch, TRPOInfo, {})``."""
+    ``start`` ``[B, obs_dim]`` (E.4.3), then :func:`batch_update` on it; ``-> (state, batch, TRPOInfo, metrics)``."""
     batch = dynamics.imagine(
         state.model.params, state.model.normaliser, pol.policy_fn, (state.policy, state.obs_norm),
         s.env.reward, start, key, horizon=s.config.imagine_horizon, member_mode=s.config.imagine_member,
         obs_bound=hp.imagine_obs_bound, unroll=s.config.imagine_unroll,
     )
-    state, info = batch_update(s, state, hp, batch, real=False)
-    return state, batch, info, {}
+    state, info, metrics = batch_update(s, state, hp, batch, real=False)
+    return state, batch, info, metrics
 
 
 def imagined_iteration(s: Setup, state: TrainState, hp: HParams, step=policy_step) -> tuple[TrainState, Metrics]:
@@ -136,9 +154,9 @@ def real_iteration(s: Setup, state: TrainState, hp: HParams) -> tuple[TrainState
         s.env, pol.policy_fn, (state.policy, state.obs_norm), key,
         num_episodes=s.config.mf_episodes_per_iter, episode_length=s.config.episode_length, ou_sigma=0.0,
     )
-    state, info = batch_update(s, state, hp, batch, real=True)
+    state, info, value_m = batch_update(s, state, hp, batch, real=True)
     metrics = {"batch_return": rollout.episode_returns(batch).mean(), "physics_unstable": rollout.physics_unstable(batch),
-               **_trpo_metrics(info)}
+               **_trpo_metrics(info), **value_m}
     return state.replace(env_steps=state.env_steps + batch.reward.size), metrics
 
 

@@ -20,6 +20,7 @@ from olbo_jax import discrepancy
 from olbo_jax import dynamics
 from olbo_jax import policy as pol
 from olbo_jax import trpo as trpo_lib
+from olbo_jax import value_fn
 from olbo_jax.config import Config
 
 Metrics = dict[str, jax.Array]
@@ -44,7 +45,9 @@ class TrainState:
     ``model`` and ``buffer`` are ``None`` for ``mf-trpo``. ``stage`` counts completed stages and
     ``env_steps`` the real steps collected (evaluation excluded). ``model_log_std`` (``[obs_dim]``, the
     model's noise of the augmented policy, appendix E.1) is ``None`` but for ``olbo``; ``critic`` (the
-    ``V`` of the bound D^G, eq. (4.8)) is ``None`` unless some ``dg_coef`` is non-zero. ``None`` fields are
+    ``V`` of the bound D^G, eq. (4.8)) is ``None`` unless some ``dg_coef`` is non-zero; ``value`` (the MLP
+    value function of the policy's advantages and its Adam state, :mod:`olbo_jax.value_fn`) is ``None`` unless
+    ``value_fn`` is ``mlp``, ``baseline`` then staying at its zeros. ``None`` fields are
     empty pytrees: the baselines' states, programs and checkpoints are those they had without them.
     """
 
@@ -59,6 +62,7 @@ class TrainState:
     env_steps: jax.Array
     model_log_std: jax.Array | None = None
     critic: discrepancy.CriticState | None = None
+    value: value_fn.ValueState | None = None
 
 
 class Setup(NamedTuple):
