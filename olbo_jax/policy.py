@@ -22,6 +22,7 @@ learning rate to sweep) and it is cheap inside one jitted stage vmapped over see
 
 from __future__ import annotations
 
+import functools
 import math
 from typing import NamedTuple
 
@@ -200,6 +201,8 @@ def trpo_objectives(
     advantages: jax.Array,
     *,
     clipped_actions: bool = True,
+    weights: jax.Array | None = None,
+    entropy_coef: jax.Array | float | None = None,
 ):
     """``(surrogate_fn, kl_fn)`` of a batch, the two closures :func:`olbo_jax.trpo.trpo` needs.
 
@@ -208,19 +211,29 @@ def trpo_objectives(
     ``surrogate_fn(p) = mean(exp(log pi_p(a|s) - log pi_old(a|s)) A)`` (rllab's NPO surrogate, to
     maximise) and ``kl_fn(p) = mean_s KL(pi_old(.|s) || pi_p(.|s))``. ``clipped_actions`` selects the
     censored likelihood for actions stored after clipping to [-1, 1] (see the module docstring).
+
+    ``entropy_coef`` c: the surrogate plus ``c * mean_s H(pi_p(.|s))`` (SLBO's entropy bonus; ``None``: no
+    term in the program). ``weights`` (a prefix of ``advantages``' shape, e.g. ``[N]`` of trajectories):
+    every mean weighted (:func:`olbo_jax.trpo.weighted_mean`), the samples of weight 0 replaced by zeros
+    first so that a diverged one adds nothing, not even to a gradient; ``None``: the plain means.
     """
     chex.assert_equal_shape_prefix([obs, action, advantages], advantages.ndim)
+    if weights is not None:
+        obs, action, advantages = (jnp.where(trpo_lib.broadcast_weights(weights, x.shape) > 0, x, 0.0)
+                                   for x in (obs, action, advantages))
+    average = functools.partial(trpo_lib.weighted_mean, weights=weights)
     mean_old, log_std_old = jax.lax.stop_gradient(policy_dist(params_old, norm, obs))
     logp_fn = log_prob_clipped if clipped_actions else log_prob
     logp_old = logp_fn(mean_old, log_std_old, action)
 
     def surrogate_fn(p):
         mean, log_std = policy_dist(p, norm, obs)
-        return jnp.mean(jnp.exp(logp_fn(mean, log_std, action) - logp_old) * advantages)
+        surrogate = average(jnp.exp(logp_fn(mean, log_std, action) - logp_old) * advantages)
+        return surrogate if entropy_coef is None else surrogate + entropy_coef * average(entropy(log_std))
 
     def kl_fn(p):
         mean, log_std = policy_dist(p, norm, obs)
-        return jnp.mean(kl(mean_old, log_std_old, mean, log_std))
+        return average(kl(mean_old, log_std_old, mean, log_std))
 
     return surrogate_fn, kl_fn
 
@@ -250,7 +263,8 @@ def baseline_init(obs_dim: int) -> jax.Array:
     return jnp.zeros((num_baseline_features(obs_dim),))
 
 
-def baseline_fit(features: jax.Array, returns: jax.Array, reg_coeff: float = 1e-5, max_tries: int = 5) -> jax.Array:
+def baseline_fit(features: jax.Array, returns: jax.Array, reg_coeff: float = 1e-5, max_tries: int = 5,
+                 weights: jax.Array | None = None) -> jax.Array:
     """Ridge regression of ``returns [...]`` on ``features [..., F]``: coefficients ``[F]``.
 
     rllab's fit: solve ``(X^T X + reg I) c = X^T y``, retrying with ``reg * 10`` (up to ``max_tries``)
@@ -259,9 +273,16 @@ def baseline_fit(features: jax.Array, returns: jax.Array, reg_coeff: float = 1e-
     and solve ``(D X^T X D + reg D^2) c' = D X^T y``, ``c = D c'``, the same solution, with the Gram
     products at full float32 precision (no TF32 on GPUs): far cheaper than ``jnp.linalg.lstsq`` (an SVD) on
     the augmented system (benchmarks/RESULTS.md, Precision).
+
+    ``weights`` (a prefix of ``returns``' shape, e.g. ``[N]`` of trajectories): the weighted fit, each row
+    times ``sqrt(w)`` (rows of weight 0 set to 0), so weights 1 give the unweighted fit's operands exactly.
     """
     x = features.reshape(-1, features.shape[-1])
     y = returns.reshape(-1)
+    if weights is not None:
+        root = jnp.sqrt(trpo_lib.broadcast_weights(weights, returns.shape).reshape(-1).astype(x.dtype))
+        x = jnp.where(root[:, None] > 0, x * root[:, None], 0.0)
+        y = jnp.where(root > 0, y * root, 0.0)
     hi = jax.lax.Precision.HIGHEST
     d = jax.lax.rsqrt(jnp.sum(x * x, axis=0) + 1e-12)  # [F]; an all-zero column gets a huge reg and c = 0
     xs = x * d
@@ -294,7 +315,7 @@ def explained_variance(pred: jax.Array, target: jax.Array) -> jax.Array:
 # --- rllab's batch step: advantages, TRPO, baseline ------------------------------------------------
 def advantages(
     norm: ObsNormaliser, baseline: jax.Array, batch, *, discount: jax.Array | float, gae_lambda: jax.Array | float,
-    fused_gae: bool = False,
+    fused_gae: bool = False, weights: jax.Array | None = None,
 ) -> tuple[jax.Array, jax.Array, jax.Array, jax.Array]:
     """rllab's targets of a batch ``[N, T, ...]`` (a :class:`olbo_jax.rollout.Transition`, real or imagined):
     ``(baseline features, values, normalised GAE advantages, discounted returns)``, leaves ``[N, T, ...]``.
@@ -302,7 +323,8 @@ def advantages(
     The values come from ``baseline``, fitted on the *previous* batch: rllab fits after computing the
     advantages, so a batch's baseline never saw its own returns. ``fused_gae`` (static): the advantages and
     the returns in one scan (:func:`olbo_jax.trpo.gae_and_returns`, half the loop trips), each element
-    computed as apart; inside a whole program XLA may fuse it differently (last bits).
+    computed as apart; inside a whole program XLA may fuse it differently (last bits). ``weights`` ``[N]``:
+    the normalisation's weighted statistics (:func:`olbo_jax.trpo.normalise_advantages`).
     """
     features = baseline_features((batch.obs - norm.mean) / norm.std)
     values = baseline_predict(baseline, features)
@@ -311,7 +333,7 @@ def advantages(
     else:
         adv = trpo_lib.gae_advantages(batch.reward, values, batch.done, discount=discount, gae_lambda=gae_lambda)
         returns = trpo_lib.discounted_returns(batch.reward, batch.done, discount=discount)
-    return features, values, trpo_lib.normalise_advantages(adv), returns
+    return features, values, trpo_lib.normalise_advantages(adv, weights=weights), returns
 
 
 def trpo_batch_update(
@@ -326,6 +348,8 @@ def trpo_batch_update(
     update_normaliser: bool = False,
     baseline_reg: jax.Array | float = 1e-5,
     fused_gae: bool = False,
+    weights: jax.Array | None = None,
+    entropy_coef: jax.Array | float | None = None,
 ):
     """One TRPO step of the policy on a batch ``[N, T, ...]``, rllab's ``BatchPolopt.train`` body: the one
     batch update of MB-TRPO's imagined batches and MF-TRPO's real ones.
@@ -339,14 +363,18 @@ def trpo_batch_update(
     Args:
       state: any ``flax.struct`` dataclass with fields ``policy``, ``obs_norm``, ``baseline`` and
         ``trpo_state`` (the stage's :class:`olbo_jax.train_state.TrainState`); only those change.
+      weights: ``[N]``, how much each trajectory counts in the advantages' normalisation, the TRPO
+        objectives and the baseline's fit (``None``: each alike, the unweighted code);
+      entropy_coef: the surrogate's entropy bonus (:func:`trpo_objectives`; ``None``: none).
     Returns:
       ``(state, TRPOInfo, explained variance of the values)``.
     """
     norm = state.obs_norm
     features, values, adv, returns = advantages(
-        norm, state.baseline, batch, discount=discount, gae_lambda=gae_lambda, fused_gae=fused_gae
+        norm, state.baseline, batch, discount=discount, gae_lambda=gae_lambda, fused_gae=fused_gae, weights=weights
     )
-    surrogate_fn, kl_fn = trpo_objectives(state.policy, norm, batch.obs, batch.action, adv, clipped_actions=clipped_actions)
+    surrogate_fn, kl_fn = trpo_objectives(state.policy, norm, batch.obs, batch.action, adv, clipped_actions=clipped_actions,
+                                          weights=weights, entropy_coef=entropy_coef)
     params, trpo_state, info = optimizer.update(
         state.trpo_state, state.policy, surrogate_fn=surrogate_fn, kl_fn=kl_fn, hparams=trpo_hparams
     )
@@ -355,6 +383,6 @@ def trpo_batch_update(
         params = rebase_normaliser(params, norm, new_norm)
         norm = new_norm
         features = baseline_features((batch.obs - norm.mean) / norm.std)
-    baseline = baseline_fit(features, returns, baseline_reg)
+    baseline = baseline_fit(features, returns, baseline_reg, weights=weights)
     state = state.replace(policy=params, obs_norm=norm, baseline=baseline, trpo_state=trpo_state)
     return state, info, explained_variance(values, returns)

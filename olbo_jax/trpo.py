@@ -115,9 +115,31 @@ def _discounted_cumsum(x: jax.Array, done: jax.Array, rate: float | jax.Array) -
     return jnp.moveaxis(ys, 0, -1)
 
 
-def normalise_advantages(advantages: jax.Array, eps: float = 1e-8) -> jax.Array:
-    """``(A - mean A) / (std A + eps)`` over all entries (rllab's ``center_adv=True``)."""
-    return (advantages - advantages.mean()) / (advantages.std() + eps)
+def normalise_advantages(advantages: jax.Array, eps: float = 1e-8, weights: jax.Array | None = None) -> jax.Array:
+    """``(A - mean A) / (std A + eps)`` over all entries (rllab's ``center_adv=True``).
+
+    ``weights`` (a prefix of ``A``'s shape, e.g. ``[N]`` of trajectories): the weighted mean and standard
+    deviation (:func:`weighted_mean`), and 0 where the weight is 0; ``None``: the plain statistics.
+    """
+    if weights is None:
+        return (advantages - advantages.mean()) / (advantages.std() + eps)
+    mean = weighted_mean(advantages, weights)
+    std = jnp.sqrt(weighted_mean(jnp.square(advantages - mean), weights))
+    return jnp.where(broadcast_weights(weights, advantages.shape) > 0, (advantages - mean) / (std + eps), 0.0)
+
+
+def broadcast_weights(weights: jax.Array, shape: tuple[int, ...]) -> jax.Array:
+    """``weights`` of a prefix of ``shape`` (``[N]`` against ``[N, T, ...]``) broadcast to ``shape``."""
+    return jnp.broadcast_to(weights.reshape(weights.shape + (1,) * (len(shape) - weights.ndim)), shape)
+
+
+def weighted_mean(x: jax.Array, weights: jax.Array | None = None) -> jax.Array:
+    """``sum(w x) / sum(w)`` over all entries of ``x``, ``weights`` of a prefix of its shape; an entry of
+    weight 0 counts as 0 even if it is not finite. ``None``: ``mean(x)``, the same operation as without."""
+    if weights is None:
+        return jnp.mean(x)
+    w = broadcast_weights(weights, x.shape).astype(x.dtype)
+    return jnp.sum(jnp.where(w > 0, x * w, 0.0)) / jnp.sum(w)
 
 
 # --- the natural-gradient step --------------------------------------------------------------------
