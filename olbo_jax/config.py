@@ -69,6 +69,7 @@ _POSITIVE = Range("positive", lambda v: v > 0)
 _ABOVE_0 = Range("> 0", lambda v: v > 0)
 _AT_LEAST_0 = Range(">= 0", lambda v: v >= 0)
 _UNIT = Range("in [0, 1]", lambda v: 0 <= v <= 1)
+_COUNT = Range("a whole number >= 0 (0: all)", lambda v: v >= 0 and float(v).is_integer())
 
 
 class PerEnv(NamedTuple):
@@ -250,6 +251,17 @@ class Config:
     imagine_obs_bound: tuple[float, ...] = _sweepable(
         0.0, "imagined states clipped to the model's obs mean +- this many stds; 0 is the paper's: unbounded, "
         "where a few trajectories can diverge", Range(">= 0 (0: no bound)", lambda v: v >= 0))
+    # levers of a sample-efficiency search (#85), traced so one program trains many arms; last, so the
+    # leaves before them keep their order. policy.trpo_objectives, policy_phases.masked_iterations
+    entropy_coef: tuple[float, ...] = _sweepable(
+        0.0, "the TRPO surrogate's bonus of this times the mean entropy of the policy (SLBO: 0.005; 0: none); "
+        "mb-trpo's and mf-trpo's steps and olbo's warm start, not olbo's joint steps", _AT_LEAST_0)
+    trpo_step_limit: tuple[float, ...] = _sweepable(
+        0.0, "TRPO steps a stage's imagined policy phase applies, at most trpo-iters-per-stage (the static "
+        "maximum, every step computed: the later ones dropped)", _COUNT)
+    trpo_trajectory_limit: tuple[float, ...] = _sweepable(
+        0.0, "the imagined trajectories of a TRPO batch that count, at most trpo-batch-size / imagine-horizon "
+        "(the static maximum, every one imagined: the later ones weigh 0)", _COUNT)
 
     # host loop
     checkpoint_every: int = _field(1, "save a checkpoint every this many stages", range=_POSITIVE)
@@ -293,6 +305,22 @@ class Config:
     def uses_discrepancy(self) -> bool:
         """D^G is on (a static check): some ``dg_coef`` is non-zero and the algorithm has a model."""
         return self.is_model_based and any(v != 0 for v in self.dg_coef)
+
+    @property
+    def uses_entropy_bonus(self) -> bool:
+        """The surrogate has its entropy term (a static check): some ``entropy_coef`` is non-zero. Off, the
+        term is not in the program at all, which stays the one without the lever to the bit."""
+        return any(v != 0 for v in self.entropy_coef)
+
+    @property
+    def uses_step_limit(self) -> bool:
+        """Some run applies fewer than ``trpo_iters_per_stage`` steps (a static check): the masked scan."""
+        return any(v != 0 for v in self.trpo_step_limit)
+
+    @property
+    def uses_trajectory_limit(self) -> bool:
+        """Some run's TRPO batches weigh fewer trajectories than imagined (a static check): the weighted step."""
+        return any(v != 0 for v in self.trpo_trajectory_limit)
 
     @property
     def olbo_rounds(self) -> int:
@@ -509,6 +537,11 @@ def validate(config: Config) -> None:
         "trpo_batch_size",
         f"must be a multiple of imagine-horizon ({config.imagine_horizon}), got {config.trpo_batch_size}",
     )
+    for name, most, what in (("trpo_step_limit", config.trpo_iters_per_stage, "trpo-iters-per-stage"),
+                             ("trpo_trajectory_limit", config.imagined_trajectories,
+                              "trpo-batch-size / imagine-horizon")):
+        top = max(getattr(config, name))
+        _require(top <= most, name, f"at most {what} ({most}), the static maximum, got {top:g}")
     _require(
         config.model_loss_horizon <= config.episode_length,
         "model_loss_horizon",

@@ -45,19 +45,34 @@ def advantages(s: Setup, state: TrainState, hp: HParams, batch: rollout.Transiti
                           fused_gae=s.config.trpo_fused_gae)
 
 
-def batch_update(s: Setup, state: TrainState, hp: HParams, batch: rollout.Transition, *, real: bool):
+def batch_update(s: Setup, state: TrainState, hp: HParams, batch: rollout.Transition, *, real: bool,
+                 weights: jax.Array | None = None):
     """One TRPO step of the policy on ``batch`` ``[N, T, ...]``, :func:`olbo_jax.policy.trpo_batch_update`
     with the setup's optimizer; ``-> (state, TRPOInfo)``.
 
     ``real``: a batch of real episodes (MF-TRPO), which stores the executed, clipped actions and updates the
     observation normaliser; an imagined batch stores the Gaussian samples themselves (the model sees them
-    clipped) and leaves the normaliser to the collection phase.
+    clipped) and leaves the normaliser to the collection phase. ``weights`` ``[N]``: how much each of the
+    batch's trajectories counts (:func:`trajectory_weights`); the surrogate has ``hp.entropy_coef`` times
+    the policy's entropy where the config has the bonus (``Config.uses_entropy_bonus``).
     """
     state, info, _ = pol.trpo_batch_update(
         state, batch, s.optimizer, discount=hp.discount, gae_lambda=hp.gae_lambda, trpo_hparams=trpo_hparams(hp),
-        clipped_actions=real, update_normaliser=real, fused_gae=s.config.trpo_fused_gae,
+        clipped_actions=real, update_normaliser=real, fused_gae=s.config.trpo_fused_gae, weights=weights,
+        entropy_coef=hp.entropy_coef if s.config.uses_entropy_bonus else None,
     )
     return state, info
+
+
+def trajectory_weights(s: Setup, hp: HParams) -> jax.Array | None:
+    """How much each of an imagined batch's ``imagined_trajectories`` trajectories counts, ``[N]``: 1 for the
+    first ``hp.trpo_trajectory_limit`` (every one where it is 0), 0 for the rest; ``None`` where no run of
+    the config limits them (the unweighted step, to the bit)."""
+    if not s.config.uses_trajectory_limit:
+        return None
+    n = s.config.imagined_trajectories
+    limit = jnp.where(hp.trpo_trajectory_limit > 0, hp.trpo_trajectory_limit, n)
+    return (jnp.arange(n) < limit).astype(jnp.float32)
 
 
 def _trpo_metrics(info: trpo_lib.TRPOInfo) -> Metrics:
@@ -77,7 +92,7 @@ def policy_step(s: Setup, state: TrainState, hp: HParams, start: jax.Array, key:
         s.env.reward, start, key, horizon=s.config.imagine_horizon, member_mode=s.config.imagine_member,
         obs_bound=hp.imagine_obs_bound, unroll=s.config.imagine_unroll,
     )
-    state, info = batch_update(s, state, hp, batch, real=False)
+    state, info = batch_update(s, state, hp, batch, real=False, weights=trajectory_weights(s, hp))
     return state, batch, info, {}
 
 
@@ -165,26 +180,58 @@ def _iterations(s: Setup, state: TrainState, hp: HParams, iteration, length: int
 
 def imagined_policy_phase(s: Setup, state: TrainState, hp: HParams, stage: jax.Array | None = None):
     """Phase 3 of MB-TRPO: ``trpo_iters_per_stage`` TRPO steps of the policy, each on a fresh imagined batch
-    of ``trpo_batch_size`` samples started from buffer states (E.4.3: 100 steps of 4000); with
-    ``trpo_validate_every`` > 0, stopped by ME-TRPO's validation (:func:`validated_iterations`)."""
-    if s.config.trpo_validate_every > 0:
-        return validated_iterations(s, state, hp)
+    of ``trpo_batch_size`` samples started from buffer states (E.4.3: 100 steps of 4000); with a
+    ``trpo_step_limit`` or ``trpo_validate_every`` > 0, the masked scan (:func:`masked_iterations`), else the
+    plain one."""
+    if s.config.trpo_validate_every > 0 or s.config.uses_step_limit:
+        return masked_iterations(s, state, hp)
     return _iterations(s, state, hp, imagined_iteration, s.config.trpo_iters_per_stage, True)
 
 
-def validated_iterations(s: Setup, state: TrainState, hp: HParams):
-    """:func:`imagined_iteration`'s TRPO steps under ME-TRPO's validation (Kurutach et al. 2018, 4.2).
+def masked_iterations(s: Setup, state: TrainState, hp: HParams):
+    """:func:`imagined_iteration`'s TRPO steps, stopped at the first of ``hp.trpo_step_limit`` steps applied
+    (0: no limit) and a failed check of ME-TRPO's validation (with ``trpo_validate_every`` > 0,
+    :func:`validation`).
+
+    The scan keeps its static length ``trpo_iters_per_stage``: a step after the stop is computed and dropped
+    (a masked step, which under ``vmap`` is what any per-run stop costs; so is the key it drew: a run stopped
+    after k steps ends the phase in the state a phase of k steps ends in), its KL and acceptance count as 0,
+    and ``trpo_steps_taken`` is the fraction of the stage's steps that were applied.
+    """
+    length = s.config.trpo_iters_per_stage
+    limit = jnp.where(hp.trpo_step_limit > 0, hp.trpo_step_limit, length)
+    check, first = validation(s, state, hp)
+
+    def iteration(carry, i):
+        st, last, stopped = carry
+        stopped = stopped | (i >= limit)
+        new, m = imagined_iteration(s, st, hp)
+        keep = lambda old, upd: jnp.where(stopped, old, upd)  # noqa: E731
+        st = jax.tree_util.tree_map(keep, st, new)
+        m = {**m, "kl": jnp.where(stopped, 0.0, m["kl"]), "accepted": jnp.where(stopped, 0.0, m["accepted"]),
+             "steps_taken": (~stopped).astype(jnp.float32)}
+        now, failed = check(st, i, last)
+        return (st, now, stopped | failed), m
+
+    (state, _, _), m = jax.lax.scan(iteration, (state, first, jnp.array(False)), jnp.arange(length))
+    return state, phase_metrics(m, state.policy, True)
+
+
+def validation(s: Setup, state: TrainState, hp: HParams):
+    """ME-TRPO's validation (Kurutach et al. 2018, 4.2) as ``(check, first)``: ``check(st, i, last) ->
+    (now, failed)`` after step ``i``, ``first`` the scores at the phase's start; with ``trpo_validate_every``
+    0, a check that never fails and scores nothing.
 
     At the phase's start and after every ``trpo_validate_every`` steps, :func:`dynamics.member_returns`
     scores the mean action under each member alone; a check at which fewer than
     ``hp.trpo_validation_fraction`` of the members improve on the previous check stops the stage's
     policy updates. The validation's start states are drawn once a stage from the buffer
     (``imagined_trajectories`` of them), from a key folded out of the run's, which the steps' draws do not
-    see: a validation that never stops (fraction 0) trains what the phase trains without it. The scan keeps its static length: a step after the stop is computed and dropped (a
-    masked step, which under ``vmap`` is what any per-run stop costs), its KL and acceptance count as 0,
-    and ``trpo_steps_taken`` is the fraction of the stage's steps that were applied.
+    see: a validation that never stops (fraction 0) trains what the phase trains without it.
     """
-    every, length = s.config.trpo_validate_every, s.config.trpo_iters_per_stage
+    every = s.config.trpo_validate_every
+    if every == 0:
+        return (lambda st, i, last: (last, jnp.array(False))), jnp.zeros(())
     # the validation's draws leave the run's key as it is, so the steps draw what they draw without it
     k_start, k_returns = jax.random.split(jax.random.fold_in(state.key, 0x7A11D))
     start = dynamics.sample_start_obs(state.buffer, k_start, s.config.imagined_trajectories)
@@ -194,20 +241,12 @@ def validated_iterations(s: Setup, state: TrainState, hp: HParams):
             st.model.params, st.model.normaliser, mean_policy, (st.policy, st.obs_norm),
             s.env.reward, start, k_returns, horizon=s.config.imagine_horizon, obs_bound=hp.imagine_obs_bound)
 
-    def iteration(carry, i):
-        st, last, stopped = carry
-        new, m = imagined_iteration(s, st, hp)
-        keep = lambda old, upd: jnp.where(stopped, old, upd)  # noqa: E731
-        st = jax.tree_util.tree_map(keep, st, new)
-        m = {**m, "kl": jnp.where(stopped, 0.0, m["kl"]), "accepted": jnp.where(stopped, 0.0, m["accepted"]),
-             "steps_taken": (~stopped).astype(jnp.float32)}
-        check = (i + 1) % every == 0  # the scan's index, the same in every run: a real branch under vmap
-        now = jax.lax.cond(check, returns, lambda _: last, st)
-        failed = check & (jnp.mean((now > last).astype(jnp.float32)) < hp.trpo_validation_fraction)
-        return (st, now, stopped | failed), m
+    def check(st: TrainState, i: jax.Array, last: jax.Array):
+        due = (i + 1) % every == 0  # the scan's index, the same in every run: a real branch under vmap
+        now = jax.lax.cond(due, returns, lambda _: last, st)
+        return now, due & (jnp.mean((now > last).astype(jnp.float32)) < hp.trpo_validation_fraction)
 
-    (state, _, _), m = jax.lax.scan(iteration, (state, returns(state), jnp.array(False)), jnp.arange(length))
-    return state, phase_metrics(m, state.policy, True)
+    return check, returns(state)
 
 
 def real_policy_phase(s: Setup, state: TrainState, hp: HParams, stage: jax.Array | None = None):

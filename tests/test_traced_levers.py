@@ -1,7 +1,8 @@
 """The traced levers of a sample-efficiency search (#85): each traced form equals its static one.
 
-Trajectory weights over an imagined batch take the TRPO step of the batch's first trajectories; the
-entropy bonus adds its analytic gradient.
+``trpo_step_limit = k`` (a masked scan of ``trpo_iters_per_stage`` steps) leaves the policy where a phase of
+``k`` steps does; ``trpo_trajectory_limit = n`` (weights over the imagined batch) takes the TRPO step of the
+batch's first ``n`` trajectories; the entropy bonus adds its analytic gradient; one program sweeps a limit.
 """
 
 import jax
@@ -23,6 +24,12 @@ def _hp(config):
     return jax.tree_util.tree_map(lambda x: x[0], cfg.stack_hparams(cfg.sweep_runs(config)))
 
 
+def _policy_phase(iters: int, **overrides):
+    """L1-MB-TRPO's smoke policy phase on the MJX swimmer with ``iters`` TRPO steps, jitted, and its hparams."""
+    config = cfg.make_config("swimmer", "l1-mb-trpo", "smoke", trpo_iters_per_stage=iters, **overrides)
+    return jax.jit(stage.make_stage(config, compiled_env("swimmer").env).policy), _hp(config)
+
+
 def _assert_trees_close(a, b, rtol=1e-5, atol=1e-6):
     for x, y in zip(jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b), strict=True):
         np.testing.assert_allclose(x, y, rtol=rtol, atol=atol)
@@ -36,6 +43,23 @@ def fitted():
     state, _ = jax.jit(built.collect)(built.init(jax.random.PRNGKey(3)), _hp(config))
     state, _ = jax.jit(built.model)(state, _hp(config))
     return state
+
+
+def test_a_step_limit_leaves_the_state_where_a_phase_of_as_many_steps_does(fitted):
+    """The first k steps of the masked scan draw the keys of a k-step phase (each step splits the run's key,
+    and a dropped step's split is dropped with it), so policy, baseline, key and step count agree."""
+    phase, hp = _policy_phase(5, trpo_step_limit=2)
+    limited, m = phase(fitted, hp)
+    phase, hp = _policy_phase(2)
+    plain, m_plain = phase(fitted, hp)
+    assert float(m["trpo_steps_taken"]) == pytest.approx(2 / 5)
+    assert "trpo_steps_taken" not in m_plain  # the defaults run the plain scan
+    _assert_trees_close(limited.policy, plain.policy)
+    _assert_trees_close(limited.baseline, plain.baseline, rtol=1e-4, atol=1e-5)
+    np.testing.assert_array_equal(limited.key, plain.key)
+    assert int(limited.trpo_state.count) == int(plain.trpo_state.count) == 2
+    # dropped steps count as KL 0: the mean over 5 of the 2 applied
+    assert float(m["trpo_kl"]) == pytest.approx(float(m_plain["trpo_kl"]) * 2 / 5, rel=1e-4, abs=1e-7)
 
 
 def _imagined_batch(state, n: int, key):
@@ -103,3 +127,32 @@ def test_the_entropy_bonus_adds_its_analytic_gradient():
         np.testing.assert_allclose(objective(coef, weights)(params) - objective(None, weights)(params),
                                    coef * pol.entropy(params.log_std), rtol=1e-4, atol=1e-8)
     assert objective(jnp.float32(0.0))(params) == objective(None)(params)
+
+
+def test_one_program_sweeps_the_step_limit(fitted):
+    """``--trpo-step-limit 0 2`` of a 3-step phase, vmapped in one program: run 0 trains what the 3-step phase
+    trains, run 1 what the 2-step phase trains."""
+    config = cfg.make_config("swimmer", "l1-mb-trpo", "smoke", trpo_step_limit=(0, 2))
+    assert config.trpo_iters_per_stage == 3 and config.sweep_size == 2
+    hp = cfg.stack_hparams(cfg.sweep_runs(config))
+    phase = jax.jit(jax.vmap(stage.make_stage(config, compiled_env("swimmer").env).policy, in_axes=(None, 0)))
+    swept, m = phase(fitted, hp)
+    np.testing.assert_allclose(m["trpo_steps_taken"], [1.0, 2 / 3], rtol=1e-6)
+    np.testing.assert_array_equal(np.asarray(swept.trpo_state.count), [3, 2])
+    for run, iters in enumerate((3, 2)):
+        phase, hp_plain = _policy_phase(iters)
+        plain, _ = phase(fitted, hp_plain)
+        # vmap batches the arithmetic (last bits, which three steps' CG and line search amplify to ~2e-5)
+        _assert_trees_close(jax.tree_util.tree_map(lambda x: x[run], swept.policy), plain.policy, atol=1e-4)
+
+
+@pytest.mark.parametrize("overrides, field", [
+    ({"trpo_step_limit": 4}, "trpo-step-limit"),  # smoke: 3 steps a stage
+    ({"trpo_step_limit": 1.5}, "trpo-step-limit"),
+    ({"trpo_trajectory_limit": (2, 5)}, "trpo-trajectory-limit"),  # smoke: 80 / 20 = 4 trajectories
+    ({"trpo_trajectory_limit": -1}, "trpo-trajectory-limit"),
+    ({"entropy_coef": -0.1}, "entropy-coef"),
+])
+def test_the_levers_are_validated(overrides, field):
+    with pytest.raises(cfg.ConfigError, match=field):
+        cfg.make_config("swimmer", "l1-mb-trpo", "smoke", **overrides)
