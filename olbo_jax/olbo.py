@@ -120,6 +120,8 @@ def joint_phase(s: Setup, state: TrainState, hp: HParams) -> tuple[TrainState, M
         lambda st, _: joint_round(s, st, hp, policy_ref, slots), state, None, length=s.config.olbo_rounds
     )
     metrics = policy_phases.phase_metrics(m, (state.policy, state.model.params, state.model_log_std))
+    if policy_phases.masks_steps(s):  # the warm start's key; the joint phase is neither limited nor validated
+        metrics["trpo_steps_taken"] = jnp.ones(())
     return state, {**metrics, "olbo_joint": jnp.ones(())}
 
 

@@ -86,7 +86,8 @@ def _trpo_metrics(info: trpo_lib.TRPOInfo) -> Metrics:
 
 def policy_step(s: Setup, state: TrainState, hp: HParams, start: jax.Array, key: jax.Array):
     """MB-TRPO's step of :func:`imagined_iteration`: the policy's imagined batch ``[B, T, ...]`` from
-    ``start`` ``[B, obs_dim]`` (E.4.3), then :func:`batch_update` on it; ``-> (state, batch, TRPOInfo, {})``."""
+    ``start`` ``[B, obs_dim]`` (E.4.3), then :func:`batch_update` on it, its trajectories weighted by
+    :func:`trajectory_weights`; ``-> (state, batch, TRPOInfo, {})``."""
     batch = dynamics.imagine(
         state.model.params, state.model.normaliser, pol.policy_fn, (state.policy, state.obs_norm),
         s.env.reward, start, key, horizon=s.config.imagine_horizon, member_mode=s.config.imagine_member,
@@ -183,9 +184,15 @@ def imagined_policy_phase(s: Setup, state: TrainState, hp: HParams, stage: jax.A
     of ``trpo_batch_size`` samples started from buffer states (E.4.3: 100 steps of 4000); with a
     ``trpo_step_limit`` or ``trpo_validate_every`` > 0, the masked scan (:func:`masked_iterations`), else the
     plain one."""
-    if s.config.trpo_validate_every > 0 or s.config.uses_step_limit:
+    if masks_steps(s):
         return masked_iterations(s, state, hp)
     return _iterations(s, state, hp, imagined_iteration, s.config.trpo_iters_per_stage, True)
+
+
+def masks_steps(s: Setup) -> bool:
+    """The imagined phase runs :func:`masked_iterations` (some run's ``trpo_step_limit``, or the validation;
+    static): its metrics then have ``trpo_steps_taken``, which a phase beside it in a ``lax.cond`` must match."""
+    return s.config.trpo_validate_every > 0 or s.config.uses_step_limit
 
 
 def masked_iterations(s: Setup, state: TrainState, hp: HParams):

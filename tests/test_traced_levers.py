@@ -146,6 +146,16 @@ def test_one_program_sweeps_the_step_limit(fitted):
         _assert_trees_close(jax.tree_util.tree_map(lambda x: x[run], swept.policy), plain.policy, atol=1e-4)
 
 
+@pytest.mark.parametrize("overrides", [{"trpo_step_limit": 1}, {"trpo_validate_every": 1}])
+def test_olbo_s_joint_phase_writes_the_masked_warm_start_s_metrics(overrides):
+    """OLBO's phase 3 is a ``lax.cond`` of L1-MB-TRPO's phase (here the masked scan) and the joint phase,
+    whose outputs must agree: the joint phase reports every step taken."""
+    config = cfg.make_config("swimmer", "olbo", "smoke", **overrides)
+    built = stage.make_stage(config, compiled_env("swimmer").env)
+    _, metrics = jax.eval_shape(built.policy, jax.eval_shape(built.init, jax.random.PRNGKey(0)), _hp(config))
+    assert "trpo_steps_taken" in metrics
+
+
 @pytest.mark.parametrize("overrides, field", [
     ({"trpo_step_limit": 4}, "trpo-step-limit"),  # smoke: 3 steps a stage
     ({"trpo_step_limit": 1.5}, "trpo-step-limit"),
