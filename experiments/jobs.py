@@ -30,6 +30,10 @@ SEARCH_ROUNDS = {
         ("b40k-i300-val", 8, {**_VALIDATED, "trpo_iters_per_stage": 300, "gae_lambda": (0.95,)}),
         ("s10k-b40k-val", 20, {**_VALIDATED, "episodes_per_stage": 10, "buffer_stages": 20, "gae_lambda": (0.95,)}),
     ),
+    # r2: the learned value function (an MLP critic bootstrapped at the imagined horizon, SLBO's) against the
+    # linear baseline at 10x the imagined samples, each with and without SLBO's entropy bonus; GAE lambda 0.95
+    "r2": tuple((f"b40k-{value}", 8, {"trpo_batch_size": 40_000, "value_fn": value, "gae_lambda": (0.95,),
+                                      "entropy_coef": (0.0, 0.005)}) for value in ("mlp", "linear")),
 }
 SEARCH_ARMS = tuple((f"{rnd}-{arm}", stages, overrides) for rnd, arms in SEARCH_ROUNDS.items()
                     for arm, stages, overrides in arms)

@@ -89,22 +89,28 @@ def advantages(
     return values, adv, adv + values
 
 
-def squared_error(params: Layers, inputs: jax.Array, targets: jax.Array) -> jax.Array:
-    """``mean (V(h) - target)^2`` over every sample."""
-    return jnp.mean(jnp.square(predict(params, inputs) - targets))
+def squared_error(params: Layers, inputs: jax.Array, targets: jax.Array, weights: jax.Array | None = None) -> jax.Array:
+    """``mean (V(h) - target)^2`` over every sample; with ``weights`` ``[N]`` (one per trajectory of a batch
+    ``[N, T]``: ``trpo_trajectory_limit``'s mask) the weighted mean, a zero-weight trajectory unseen."""
+    err = jnp.square(predict(params, inputs) - targets)
+    if weights is None:
+        return jnp.mean(err)
+    w = jnp.broadcast_to(weights[:, None], err.shape)
+    return jnp.sum(jnp.where(w > 0, err, 0.0) * w) / jnp.maximum(jnp.sum(w), 1e-8)
 
 
 def fit(value: ValueState, inputs: jax.Array, targets: jax.Array, *, learning_rate: jax.Array | float,
-        steps: int) -> tuple[ValueState, jax.Array]:
+        steps: int, weights: jax.Array | None = None) -> tuple[ValueState, jax.Array]:
     """``steps`` (static) full-batch Adam steps of :func:`squared_error`; ``-> (value, error before them)``.
 
-    ``inputs [..., obs_dim]``, ``targets [...]`` (:func:`advantages`' third output, held fixed).
+    ``inputs [..., obs_dim]``, ``targets [...]`` (:func:`advantages`' third output, held fixed); ``weights``:
+    :func:`squared_error`'s.
     """
     targets = jax.lax.stop_gradient(targets)
     adam = optax.scale_by_adam()
 
     def step(v: ValueState, _):
-        loss, grads = jax.value_and_grad(squared_error)(v.params, inputs, targets)
+        loss, grads = jax.value_and_grad(squared_error)(v.params, inputs, targets, weights)
         updates, opt_state = adam.update(grads, v.opt_state, v.params)
         params = jax.tree_util.tree_map(lambda p, u: p - learning_rate * u, v.params, updates)
         return ValueState(params=params, opt_state=opt_state), loss
