@@ -118,6 +118,10 @@ PREFIX = {"figure1": ("fig1-",), "figure2": ("fig2-",), "horizon1000": ("h1000-"
           "olbo-block-cg": ("abl-halfcheetah-olbo-block-cg", "abl-swimmer-olbo-block-cg"),
           "obs-bound": ("abl-halfcheetah-l1-obs-bound",), "dg-bounded": ("abl-noisy-l1-dg-bounded",),
           "olbo-720k": ("olbo-720k-",), "h1000-search": ("h1000s-",), "h1000-heldout": ("h1000h-",)}
+# figures that experiments.sample_efficiency reports (its table of every setting, its figures and held-out
+# test), not experiments.report: a search arm's static sizes are not in a curve's label, so two arms'
+# settings would share one curve of a figure drawn from their folders
+OWN_REPORT = ("h1000-search", "h1000-heldout")
 # runs of other figures drawn in a figure's plots as its reference (the ablations against the paper's
 # figures; a curve's label names its non-default settings, so the two never merge). Not figure1's OLBO in
 # olbo-720k's: its seeds are the same curve's, run again (plot.curves refuses a seed in two folders)

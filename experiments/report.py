@@ -15,7 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
-from experiments.jobs import H1000, PREFIX, REFERENCE, figure_dirs, job_dirs
+from experiments.jobs import H1000, OWN_REPORT, PREFIX, REFERENCE, figure_dirs, job_dirs
 
 # the "stated return" of the steps-to-reach column, per env (about half the paper's best curves reach)
 REACH = {"halfcheetah": 300.0, "swimmer": 30.0, "noisy-halfcheetah": 200.0}
@@ -383,6 +383,8 @@ def write(root: Path, results: Path) -> list[dict]:
     summaries = []
     pool: dict[tuple[str, int, str], tuple] = {}  # every curve, for the claims (pool_curve: the most seeds, then the furthest, wins)
     for figure in PREFIX:
+        if figure in OWN_REPORT:
+            continue
         curves = {d: plot.curves([d]) for d in figure_dirs(root, figure) if (d / "metrics.jsonl").exists()}
         dirs = [d for d, c in curves.items() if any(len(x) for x, *_ in c.values())]
         if not dirs:

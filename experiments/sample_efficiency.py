@@ -142,13 +142,31 @@ def heldout_test(rows: list[dict]) -> str:
     return "\n".join(lines) + "\n"
 
 
+def search_curves(root: Path) -> dict:
+    """``label -> (x, mean, std, seeds)`` of every search setting, its label led by its arm: an arm's static
+    sizes (batch, steps, stage length) are not among the swept values a curve's label names, so two arms'
+    settings would otherwise share a label (:func:`olbo_jax.plot.curves`)."""
+    from olbo_jax import plot
+
+    out = {}
+    for d in jobs.figure_dirs(root, "h1000-search"):
+        if (d / "metrics.jsonl").exists():
+            arm = ARMS.get(d.name, (d.name,))[0]
+            for label, curve in plot.curves([d]).items():
+                setting = label.split(") ", 1)[1] if ") " in label else label
+                out[f"{arm}: {setting}"] = curve
+    return out
+
+
 def report(root: Path, results: Path) -> str:
-    """``sample-efficiency.md`` (the search's table, the held-out table and test) and the held-out figure
-    beside Brax SAC's under ``results``."""
+    """``sample-efficiency.md`` (the search's table, the held-out table and test), the search's figure and
+    the held-out figure beside Brax SAC's under ``results``."""
     from olbo_jax import plot
 
     results.mkdir(parents=True, exist_ok=True)
     text = [f"## Search (seeds {jobs.SEARCH_SEEDS[0]}-{jobs.SEARCH_SEEDS[-1]})", "", search_table(arm_rows(root))]
+    if curves := search_curves(root):
+        plot.plot_runs([], output=results / "sample-efficiency-search-halfcheetah.png", extra=curves)
     held = heldout_rows(root)
     if held:
         text += [f"## Held out (seeds {jobs.HELDOUT_SEEDS[0]}-{jobs.HELDOUT_SEEDS[-1]})", "", search_table(held),

@@ -129,7 +129,7 @@ def plot_runs(dirs: Sequence[Path], *, output: Path | None = None, metric: str =
     ax.set_title(f"{metric.replace('_', ' ')}: mean and std over seeds")
     ax.grid(alpha=0.3)
     if drawn > 3:  # a long legend inside the axes hides curves (dg-bounded's five did): put it below them
-        ax.legend(fontsize=8, loc="upper left", bbox_to_anchor=(0.0, -0.14))
+        ax.legend(fontsize=8, loc="upper left", bbox_to_anchor=(0.0, -0.2))  # below the x label
     else:
         ax.legend(fontsize=8)
     fig.tight_layout()

@@ -3,6 +3,7 @@ error), the runner, and the report's summaries, SAC comparison and claims."""
 
 from __future__ import annotations
 
+import math
 import sys
 from pathlib import Path
 
@@ -425,7 +426,9 @@ def test_the_search_chooses_at_200k_on_seeds_0_7_only_when_every_setting_finishe
                          score=lambda t, r, name=name: t / 1000 * (1.0 + r["seed"]) + 100.0 * (
                              name == best and r.get("trpo_validation_fraction") == 0.7))
     rows = se.arm_rows(root)
-    assert len(rows) == 4 + 2 + 2 + 2 and all(r["finished"] for r in rows)
+    # one row per arm and combination of its swept values (a tuple of several values is a traced sweep)
+    settings = sum(math.prod(len(v) for v in o.values() if isinstance(v, tuple)) for _, _, o in jobs.SEARCH_ARMS)
+    assert settings == 4 + 2 + 2 + 2 + 2 + 2 and len(rows) == settings and all(r["finished"] for r in rows)
     choice = se.choose(root)
     assert (choice["job"], choice["overrides"]["trpo_validation_fraction"]) == (best, [0.7])
     assert choice["overrides"]["trpo_iters_per_stage"] == 300 and choice["search"]["seeds"] == list(range(8))
@@ -450,3 +453,22 @@ def test_the_search_chooses_at_200k_on_seeds_0_7_only_when_every_setting_finishe
     failed.write_text("\n".join([json.dumps({**json.loads(lines[0]), "failed": True}), *lines[1:]]) + "\n")
     with pytest.raises(SystemExit, match="not every setting has finished"):
         se.choose(root)
+
+
+def test_the_committed_search_report_is_what_its_command_writes(tmp_path):
+    """``python -m experiments.sample_efficiency report`` over the committed runs writes the committed
+    ``sample-efficiency.md`` byte for byte, with every committed search setting in it, and draws each arm's
+    settings as their own curves (an arm's static sizes are not in a curve's label); the general report
+    (``experiments.figures report``) leaves the search's folders to it."""
+    from experiments import report as figures_report
+    from experiments import sample_efficiency as se
+
+    root = Path(__file__).resolve().parents[1] / "experiments" / "results"
+    text = se.report(root, tmp_path)
+    assert text == (root / "sample-efficiency.md").read_text()
+    rows = se.arm_rows(root)
+    assert rows and len(text.splitlines()) >= 4 + len(rows)
+    assert len(se.search_curves(root)) == len(rows) and (tmp_path / "sample-efficiency-search-halfcheetah.png").exists()
+    assert {"h1000-search", "h1000-heldout"} <= set(jobs.OWN_REPORT)
+    summaries = figures_report.write(root, tmp_path / "general")
+    assert not any(s["job"].startswith("h1000s-") for s in summaries)
