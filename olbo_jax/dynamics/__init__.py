@@ -19,8 +19,10 @@ from olbo_jax.dynamics.fitting import (
     ExtraLoss,
     FitHParams,
     adam_step,
+    elite_members,
     fit,
     fit_steps,
+    holdout_error,
     holdout_mask,
     init,
     make_fit,
@@ -60,8 +62,8 @@ from olbo_jax.rollout import Transition  # the data every function here takes
 __all__ = [
     "DynamicsConfig", "DynamicsState", "ERROR_NORMS", "ExtraLoss", "FitHParams", "MEMBER_MODES", "MEMBER_TILE", "member_returns",
     "NORMS", "NextStateFn", "Normaliser", "Params", "PolicyFn", "PyTree", "RewardFn", "Transition", "adam_step",
-    "bound_obs", "denormalise_delta", "ensemble_apply", "error_norm", "fit", "fit_steps", "gaussian_log_prob",
-    "holdout_mask", "identity_normaliser", "imagine", "imagine_scan", "init", "init_params", "log_prob",
+    "bound_obs", "denormalise_delta", "elite_members", "ensemble_apply", "error_norm", "fit", "fit_steps", "gaussian_log_prob",
+    "holdout_error", "holdout_mask", "identity_normaliser", "imagine", "imagine_scan", "init", "init_params", "log_prob",
     "make_fit", "member_apply", "model_loss", "normalise_delta", "normalise_inputs", "normaliser_from_data",
     "predict", "sample_start_obs", "window_starts",
 ]

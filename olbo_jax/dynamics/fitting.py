@@ -10,6 +10,13 @@ stage n. With a buffer of 5 stages' data (E.4.1) that is the same number of grad
 (see :func:`fit_steps`), so ``fit`` runs a ``lax.scan`` of a static length. The normaliser is set from the
 training slots at the first fit (:mod:`olbo_jax.dynamics.model`).
 
+Early stopping (``DynamicsConfig.eval_every`` > 0; 0, the default, is the fit above to the bit). Every
+``eval_every`` steps each member's held-out error is measured (:func:`holdout_error`); each member keeps a
+snapshot of its best-held-out params, and a member with ``FitHParams.patience`` evaluations in a row
+without improvement is frozen for the rest of the fit; the fit returns each member's best snapshot. This is
+the held-out early stopping of the MBPO and PETS code (Janner et al. 2019; Chua et al. 2018), per member
+(:func:`_train_early_stopping`).
+
 Static vs traced. :class:`DynamicsConfig` holds everything that sets a shape or a loop count (it is hashable,
 pass it as a static argument); :class:`FitHParams` holds the numeric hyperparameters (leaves), so a sweep
 over the learning rate, or over the losses, is a ``vmap`` of one compiled program.
@@ -70,6 +77,8 @@ class DynamicsConfig:
       holdout_block: consecutive slots held out together; the episode length holds out whole episodes.
       update_normaliser_every_stage: recompute the normaliser at every fit, not only the first (E.4.2).
       std_floor: lower bound on every normaliser std (a constant dimension would otherwise divide by 0).
+      eval_every: early stopping on the held-out error, evaluated every this many gradient steps
+        (:func:`_train_early_stopping`; ``FitHParams.patience``); 0 (the default) trains every step.
     """
 
     obs_size: int
@@ -83,6 +92,7 @@ class DynamicsConfig:
     holdout_block: int = 1
     update_normaliser_every_stage: bool = False
     std_floor: float = 1e-6
+    eval_every: int = 0
 
     def __post_init__(self):
         if self.norm not in NORMS:
@@ -93,6 +103,8 @@ class DynamicsConfig:
             raise ValueError(f"hidden sizes must be positive, got {self.hidden}")
         if self.holdout_every == 1 or self.holdout_every < 0 or self.holdout_block <= 0:
             raise ValueError("holdout_every must be 0 or >= 2 and holdout_block positive")
+        if self.eval_every < 0:
+            raise ValueError(f"eval_every must be >= 0, got {self.eval_every}")
         object.__setattr__(self, "hidden", tuple(int(h) for h in self.hidden))
 
 
@@ -105,10 +117,14 @@ class FitHParams:
       norm_index: ``None`` (the loss is ``DynamicsConfig.norm``) or an int32 scalar indexing :data:`NORMS`:
         the loss then is a traced choice, so runs with different losses share one program (a sweep over
         ``mse``, ``l2`` and ``l1`` in one vmap; :func:`error_norm`).
+      patience: with ``DynamicsConfig.eval_every`` > 0, a member is frozen at its ``patience``-th evaluation
+        in a row without a lower held-out error (0: at its first); a scalar, read by nothing else, so it
+        sets no shape and a sweep over it is a ``vmap``.
     """
 
     learning_rate: jax.Array | float = 1e-3
     norm_index: jax.Array | None = None
+    patience: jax.Array | float = 5.0
 
 
 @struct.dataclass
@@ -253,8 +269,14 @@ def adam_step(
     return params, opt_state, losses
 
 
-def _holdout_error(params: Params, normaliser: Normaliser, buf, config: DynamicsConfig, norm) -> jax.Array:
-    """``[E]`` one-step loss (``norm``) over the valid held-out slots; NaN when there are none."""
+def holdout_error(params: Params, normaliser: Normaliser, buf: buffer_lib.ReplayBuffer, config: DynamicsConfig,
+                  norm: str | jax.Array) -> jax.Array:
+    """``[E]`` each member's one-step loss (``norm``, a name or a traced index) over the buffer's valid held-out
+    slots (:func:`holdout_mask`); NaN when there are none.
+
+    What :func:`fit` reports before and after, what its early stopping compares, and what ranks the elites
+    (:func:`elite_members`).
+    """
     idx = np.nonzero(holdout_mask(config, buf.capacity))[0]
     if idx.size == 0:
         return jnp.full((config.ensemble_size,), jnp.nan)
@@ -287,6 +309,9 @@ def fit(
     visits each slot once (:func:`_train`). The order is drawn once per fit and reused by its epochs
     ("shuffle once"; a fresh sort per epoch would cost a sort of the whole buffer per step under ``vmap``).
     Held-out error: the one-step loss on the held-out slots (:func:`holdout_mask`), before and after.
+    Early stopping (``config.eval_every`` > 0, :func:`_train_early_stopping`): each member stops at
+    ``hparams.patience`` evaluations without a better held-out error and the fit returns each member's
+    best-held-out params; ``holdout_loss`` is then theirs.
 
     Args:
       buf: a :class:`~olbo_jax.buffer.ReplayBuffer` of :class:`Transition` (leaves ``[capacity, ...]``).
@@ -296,7 +321,9 @@ def fit(
     Returns:
       ``(state, metrics)``; metrics: ``train_loss`` ``[E]`` (mean over the last tenth of the steps),
       ``train_loss_mean``, ``holdout_loss`` ``[E]``, ``holdout_loss_mean``, ``holdout_loss_before`` ``[E]``
-      (with the params before this fit), ``holdout_loss_before_mean``, ``num_train_starts``.
+      (with the params before this fit), ``holdout_loss_before_mean``, ``num_train_starts``; with early
+      stopping also ``steps_taken`` ``[E]`` (the fraction of the steps each member trained),
+      ``steps_taken_mean`` and ``holdout_evals`` ``[num_steps // eval_every, E]`` (each evaluation's errors).
     """
     if num_steps <= 0:
         raise ValueError(f"num_steps must be positive, got {num_steps}")
@@ -308,13 +335,20 @@ def fit(
     num_eligible = jnp.maximum(eligible.sum(), 1)
     orders = _member_orders(key, eligible, config.ensemble_size)  # [E, capacity]
     norm = config.norm if hparams.norm_index is None else hparams.norm_index
-    before = _holdout_error(state.params, normaliser, buf, config, norm)
-    params, opt_state, losses = _train(
-        state.params, state.opt_state, normaliser, buf.data, orders, num_eligible, hparams.learning_rate,
-        config=config, num_steps=num_steps, norm=norm, extra_loss=extra_loss,
-    )
-    after = _holdout_error(params, normaliser, buf, config, norm)
-    metrics = _fit_metrics(losses, before, after, eligible)
+    before = holdout_error(state.params, normaliser, buf, config, norm)
+    if config.eval_every == 0:
+        params, opt_state, losses = _train(
+            state.params, state.opt_state, normaliser, buf.data, orders, num_eligible, hparams.learning_rate,
+            config=config, num_steps=num_steps, norm=norm, extra_loss=extra_loss,
+        )
+        stopping = {}
+    else:
+        params, opt_state, losses, stopping = _train_early_stopping(
+            state.params, state.opt_state, normaliser, buf, orders, num_eligible, hparams, before,
+            config=config, num_steps=num_steps, norm=norm, extra_loss=extra_loss,
+        )
+    after = holdout_error(params, normaliser, buf, config, norm)
+    metrics = {**_fit_metrics(losses, before, after, eligible), **stopping}
     return DynamicsState(params, opt_state, normaliser, state.num_fits + 1), metrics
 
 
@@ -357,6 +391,116 @@ def _train(
 
     (params, opt_state), losses = jax.lax.scan(step, (params, opt_state), jnp.arange(num_steps, dtype=jnp.int32))
     return params, opt_state, losses
+
+
+def _masked(active: jax.Array, new, old):
+    """``new`` where a member is ``active`` (``[E]`` bool), else ``old``, leaf by leaf: the params' and Adam's
+    moments' leaves are ``[E, ...]``; a scalar leaf (Adam's step count, one for all members) is ``new``'s."""
+
+    def pick(n, o):
+        if n.ndim == 0:
+            return n
+        return jnp.where(active.reshape((-1,) + (1,) * (n.ndim - 1)), n, o)
+
+    return jax.tree_util.tree_map(pick, new, old)
+
+
+def _train_early_stopping(
+    params: Params,
+    opt_state: optax.OptState,
+    normaliser: Normaliser,
+    buf: buffer_lib.ReplayBuffer,
+    orders: jax.Array,
+    num_eligible: jax.Array,
+    hparams: FitHParams,
+    before: jax.Array,
+    *,
+    config: DynamicsConfig,
+    num_steps: int,
+    norm: str | jax.Array,
+    extra_loss: ExtraLoss | None,
+) -> tuple[Params, optax.OptState, jax.Array, dict[str, jax.Array]]:
+    """:func:`_train`'s steps with early stopping on the held-out error, per member (``config.eval_every`` > 0).
+
+    The held-out early stopping of the MBPO code (Janner et al. 2019, whose ensemble keeps each member's
+    best-validating snapshot and stops after a few epochs without improvement) and of PETS' (Chua et al.
+    2018), per member. After every ``eval_every``-th step each member's held-out error
+    ``e_k = holdout_error(theta_k)`` (:func:`holdout_error`) is compared with its best so far ``b``
+    (``b_0`` the error of the params the fit starts from, the first snapshot); ``e_k < b`` snapshots the
+    member's params and resets its count of evaluations without improvement, else the count grows, and at
+    ``hparams.patience`` (traced; 0 freezes at the first miss) the member is frozen: its params and Adam
+    moments stay as they are for the rest of the fit (Adam's step count, a scalar shared by the members,
+    runs on). After the last step the final params are scored once more, and each member returns the better
+    of them and its best snapshot, so its ``holdout_loss`` is ``min(b_0, e_1, ..., e_final)``.
+
+    The scan keeps its static length ``num_steps``: a frozen member's steps are computed and masked out
+    (``jnp.where``), which under ``vmap`` is what a per-run, per-member stop costs; each evaluation is a
+    ``lax.cond`` on the scan's index, a real branch under ``vmap``, and costs one forward pass of the
+    ensemble over the held-out slots. Without held-out data (no valid held-out slot) every evaluation counts
+    as an improvement: nothing stops and the last params are returned.
+
+    Returns:
+      ``(params, opt_state, losses [num_steps, E], metrics)``: ``steps_taken`` ``[E]`` (the fraction of the
+      steps each member trained), ``steps_taken_mean``, ``holdout_evals`` ``[num_steps // eval_every, E]``.
+    """
+    every, e = config.eval_every, config.ensemble_size
+    held = buffer_lib.valid_mask(buf) & jnp.asarray(holdout_mask(config, buf.capacity))
+    blind = ~held.any()  # no held-out data: nothing to stop on
+
+    def score(p):
+        return holdout_error(p, normaliser, buf, config, norm)
+
+    def evaluate(carry):
+        params, best_params, best, misses, active = carry
+        err = score(params)
+        improved = (err < best) | blind
+        best_params = _masked(improved, params, best_params)
+        best = jnp.where(improved, err, best)
+        misses = jnp.where(improved, 0, misses + 1)
+        active = active & ~((misses > 0) & (misses.astype(jnp.float32) >= hparams.patience))
+        return (best_params, best, misses, active), err
+
+    def skip(carry):
+        _, best_params, best, misses, active = carry
+        return (best_params, best, misses, active), jnp.full((e,), jnp.nan)
+
+    def step(carry, k):
+        params, opt_state, best_params, best, misses, active = carry
+        pos = (k * config.batch_size + jnp.arange(config.batch_size)) % num_eligible
+        start = jnp.take_along_axis(orders, jnp.broadcast_to(pos, (e, pos.shape[0])), 1)
+        new_params, new_opt, losses = adam_step(
+            params, opt_state, normaliser, buf.data, start, hparams.learning_rate,
+            horizon=config.horizon_h, norm=norm, extra_loss=extra_loss,
+        )
+        trained = active
+        params, opt_state = _masked(active, new_params, params), _masked(active, new_opt, opt_state)
+        # the scan's index is the same in every run: a real branch under vmap
+        (best_params, best, misses, active), err = jax.lax.cond(
+            (k + 1) % every == 0, evaluate, skip, (params, best_params, best, misses, active))
+        return (params, opt_state, best_params, best, misses, active), (losses, trained, err)
+
+    init = (params, opt_state, params, jnp.where(jnp.isfinite(before), before, jnp.inf),
+            jnp.zeros((e,), jnp.int32), jnp.ones((e,), bool))
+    (params, opt_state, best_params, best, _, _), (losses, trained, errs) = jax.lax.scan(
+        step, init, jnp.arange(num_steps, dtype=jnp.int32))
+    final = (score(params) < best) | blind
+    params = _masked(final, params, best_params)
+    steps_taken = trained.astype(jnp.float32).mean(0)
+    metrics = {"steps_taken": steps_taken, "steps_taken_mean": steps_taken.mean(),
+               "holdout_evals": errs[every - 1::every]}
+    return params, opt_state, losses, metrics
+
+
+def elite_members(errors: jax.Array, k: int) -> jax.Array:
+    """``[k]`` int32: the ``k`` members of lowest held-out error ``errors`` ``[E]`` (:func:`holdout_error`), in
+    order of error, ties broken by index (a stable sort; NaN errors rank last).
+
+    The "elites" of PETS' and MBPO's code (Chua et al. 2018; Janner et al. 2019): train ``E`` members, imagine
+    with the ``k`` that validate best (:func:`olbo_jax.dynamics.imagine`'s ``members``).
+    """
+    if not 0 < k <= errors.shape[-1]:
+        raise ValueError(f"k must be in [1, {errors.shape[-1]}], got {k}")
+    return jnp.argsort(errors, stable=True)[:k].astype(jnp.int32)
 
 
 def _fit_metrics(

@@ -9,7 +9,9 @@ imagined batches), and :func:`olbo_jax.augmented.imagine` a sample of ``pi~``'s 
 
 Members. At every step each trajectory takes the prediction of one ensemble member: a fresh uniform draw
 per trajectory per step (``member_mode="random"``, as ME-TRPO) or one draw per trajectory kept for the
-whole horizon (``"fixed"``).
+whole horizon (``"fixed"``). With ``members`` (``[k]`` indices, e.g. the elites of
+:func:`olbo_jax.dynamics.elite_members`: PETS, Chua et al. 2018; MBPO, Janner et al. 2019) the draws are
+uniform over those ``k`` members alone; without, over all ``E``, the draws of every run before the option.
 
 Example::
 
@@ -68,6 +70,7 @@ def imagine(
     action_bound: float | None = 1.0,
     obs_bound: jax.Array | float = 0.0,
     unroll: int = 1,
+    members: jax.Array | None = None,
 ) -> Transition:
     """A batch of imagined trajectories through the ensemble, all ``horizon`` steps in one ``lax.scan``.
 
@@ -89,6 +92,8 @@ def imagine(
       obs_bound: each next state is :func:`bound_obs`'d (before the reward and the next step); traced
         scalar, 0 (the default, the paper's) for none.
       unroll: static, the scan's unroll factor (:func:`imagine_scan`).
+      members: ``[k]`` int, the members a trajectory may draw (the elites; :func:`imagine_scan`); ``None``:
+        all ``E``.
     Returns:
       :class:`Transition` with leaves ``[B, T, ...]``; ``done`` is 1 at the last step (a time limit).
     """
@@ -105,6 +110,7 @@ def imagine(
     traj, _ = imagine_scan(
         next_state, policy_fn, policy_params, reward_fn, normaliser, start_obs, key, horizon=horizon,
         ensemble_size=ensemble_size, member_mode=member_mode, obs_bound=obs_bound, keep_sample=False, unroll=unroll,
+        members=members,
     )
     return traj
 
@@ -112,8 +118,10 @@ def imagine(
 def member_returns(
     params: Params, normaliser: Normaliser, policy_fn: PolicyFn, policy_params: PyTree, reward_fn: RewardFn,
     start_obs: jax.Array, key: jax.Array, *, horizon: int, obs_bound: jax.Array | float = 0.0,
+    members: jax.Array | None = None,
 ) -> jax.Array:
-    """``[E]``: the mean imagined return from ``start_obs`` ``[B, obs_dim]`` under each ensemble member alone.
+    """``[E]``: the mean imagined return from ``start_obs`` ``[B, obs_dim]`` under each ensemble member alone
+    (``[k]``, under each of ``members``, the elites imagination uses, where given).
 
     ME-TRPO's validation (Kurutach et al. 2018, section 4.2) asks whether a policy update improves the
     return under most of the members: a return that rises under one member and falls under the others is
@@ -136,7 +144,7 @@ def member_returns(
         )
         return traj.reward.sum(axis=-1).mean()
 
-    return jax.vmap(one)(jnp.arange(ensemble_size))
+    return jax.vmap(one)(jnp.arange(ensemble_size) if members is None else members)
 
 
 # next_state(obs [B, obs_dim], action [B, act_dim], member [B] int, key) -> the model's next state [B, obs_dim]
@@ -158,6 +166,7 @@ def imagine_scan(
     obs_bound: jax.Array | float,
     keep_sample: bool,
     unroll: int = 1,
+    members: jax.Array | None = None,
 ) -> tuple[Transition, jax.Array]:
     """The imagined-rollout scan of every caller: :func:`imagine` (the ensemble's mean, or a fixed noise)
     and :func:`olbo_jax.augmented.imagine` (``pi~``'s own samples, appendix E.1).
@@ -175,6 +184,11 @@ def imagine_scan(
     in the loop body but the policy's and the model noise's own draws. ``unroll`` (static) is the scan's
     unroll factor: fewer loop trips (on a GPU each returns its predicate to the host), a larger body.
 
+    ``members`` ``[k]`` int (``k`` static, e.g. the elites, :func:`olbo_jax.dynamics.elite_members`): each
+    draw is ``members[j]``, ``j`` uniform in ``[0, k)`` from the same key, so the members a batch uses are
+    exactly those ``k``; ``None`` draws uniformly over ``[0, ensemble_size)``, the numbers of every run
+    before the option, to the bit.
+
     Returns:
       ``(Transition [B, T, ...], member [B, T] int32)``; ``done`` is 1 at the last step (a time limit).
     """
@@ -185,7 +199,8 @@ def imagine_scan(
     chex.assert_rank(start_obs, 2)
     batch = start_obs.shape[0]
     key_member, key_scan = jax.random.split(key)
-    fixed_members = jax.random.randint(key_member, (batch,), 0, ensemble_size)
+    choices = ensemble_size if members is None else members.shape[0]
+    fixed_members = jax.random.randint(key_member, (batch,), 0, choices)
 
     def step(obs, xs):
         k_pi, k_noise, members, t = xs
@@ -196,7 +211,8 @@ def imagine_scan(
         done = jnp.full((batch,), t == horizon - 1, jnp.float32)
         return bounded, (Transition(obs, action, reward, sample if keep_sample else bounded, done), members)
 
-    xs = (*_step_draws(key_scan, horizon, batch, ensemble_size, member_mode, fixed_members), jnp.arange(horizon))
+    k_pi, k_noise, drawn = _step_draws(key_scan, horizon, batch, choices, member_mode, fixed_members)
+    xs = (k_pi, k_noise, drawn if members is None else members[drawn], jnp.arange(horizon))
     _, (traj, members) = jax.lax.scan(step, start_obs, xs, unroll=unroll)
     swap = lambda x: jnp.swapaxes(x, 0, 1)  # noqa: E731  [T, B] -> [B, T]
     return jax.tree_util.tree_map(swap, traj), swap(members).astype(jnp.int32)
