@@ -279,6 +279,7 @@ def imagine(
     member_mode: str = "random",
     obs_bound: jax.Array | float = 0.0,
     unroll: int = 1,
+    members: jax.Array | None = None,
 ) -> tuple[Transition, jax.Array]:
     """Rollouts of ``pi~`` in ``M~``: the next state *is* the model's sample, all steps in one ``lax.scan``.
 
@@ -293,6 +294,9 @@ def imagine(
         ``next_obs`` stays the sample (the action part of ``pi~``, whose density the TRPO step takes).
         0 (the default, the paper's) for none.
       unroll: static, the scan's unroll factor (:func:`olbo_jax.dynamics.imagination.imagine_scan`).
+      members: ``[k]`` int, the members ``k`` is drawn from (the elites); ``None``: all. The member is drawn
+        independently of ``pi~``'s parameters, so restricting the draw leaves the density the step takes
+        as it is: the sampled member's Gaussian.
     Returns:
       ``(Transition [B, T, ...], member [B, T] int32)``; ``done`` is 1 at the last step (a time limit).
     """
@@ -306,5 +310,5 @@ def imagine(
     return imagination.imagine_scan(
         next_state, pol.policy_fn, (params.policy, obs_norm), reward_fn, model_normaliser, start_obs, key,
         horizon=horizon, ensemble_size=ensemble_size, member_mode=member_mode, obs_bound=obs_bound,
-        keep_sample=True, unroll=unroll,
+        keep_sample=True, unroll=unroll, members=members,
     )

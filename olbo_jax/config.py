@@ -151,6 +151,15 @@ class Config:
                                      range=_POSITIVE)
     update_normaliser_every_stage: bool = _field(
         False, "recompute the model's input normaliser at every fit, not from the first stage's data alone (E.4.2)")
+    # model quality against model exploitation (#85): dynamics.elite_members, dynamics.fitting._train_early_stopping
+    model_elites: int = _field(
+        0, "imagine with the k members of lowest held-out one-step loss after each stage's fit (PETS' and MBPO's "
+        "elites), at most ensemble-size: mb-trpo's imagined steps, their validation and olbo's warm start and joint "
+        "steps draw their members from them (0: all members)", range=_AT_LEAST_0)
+    model_eval_every: int = _field(
+        0, "early stopping of the model's fit: every N gradient steps each member's held-out loss is measured, its "
+        "best params kept, and a member with model-patience evaluations in a row without improvement is frozen; "
+        "the fit returns each member's best (0: off, every step trained)", range=_AT_LEAST_0)
     imagine_member: str = _field(
         "random", "the member an imagined step takes: random (a fresh draw each step, as ME-TRPO) or fixed (one "
         "draw per trajectory)")
@@ -274,6 +283,9 @@ class Config:
     trpo_trajectory_limit: tuple[float, ...] = _sweepable(
         0.0, "the imagined trajectories of a TRPO batch that count, at most trpo-batch-size / imagine-horizon "
         "(the static maximum, every one imagined: the later ones weigh 0)", _COUNT)
+    model_patience: tuple[float, ...] = _sweepable(
+        5.0, "model-eval-every: a member is frozen at its this-many-th evaluation in a row without a lower held-out "
+        "loss (0: at its first)", Range("a whole number >= 0", lambda v: v >= 0 and float(v).is_integer()))
 
     # host loop
     checkpoint_every: int = _field(1, "save a checkpoint every this many stages", range=_POSITIVE)
@@ -333,6 +345,12 @@ class Config:
     def uses_trajectory_limit(self) -> bool:
         """Some run's TRPO batches weigh fewer trajectories than imagined (a static check): the weighted step."""
         return any(v != 0 for v in self.trpo_trajectory_limit)
+
+    @property
+    def uses_elites(self) -> bool:
+        """Imagination draws from ``model_elites`` members, not all (a static check; 0: all, the program
+        without the lever)."""
+        return self.model_elites > 0
 
     @property
     def olbo_rounds(self) -> int:
@@ -556,6 +574,11 @@ def validate(config: Config) -> None:
         top = max(getattr(config, name))
         _require(top <= most, name, f"at most {what} ({most}), the static maximum, got {top:g}")
     _require(
+        config.model_elites <= config.ensemble_size,
+        "model_elites",
+        f"at most ensemble-size ({config.ensemble_size}), got {config.model_elites}",
+    )
+    _require(
         config.model_loss_horizon <= config.episode_length,
         "model_loss_horizon",
         f"at most episode-length ({config.episode_length})",
@@ -572,6 +595,8 @@ def _validate_algorithm(config: Config) -> None:
         spec.model or not config.eval_with_collect,
         "eval_with_collect", f"{config.algo} has no collection phase to evaluate in (it collects inside its TRPO steps)",
     )
+    for name in ("model_elites", "model_eval_every"):
+        _require(spec.model or getattr(config, name) == 0, name, f"{config.algo} has no model")
     _require(
         spec.model or all(v == 0 for v in config.dg_coef),
         "dg_coef", f"the discrepancy loss needs a model-based algorithm, not {config.algo}",

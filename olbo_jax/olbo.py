@@ -60,7 +60,8 @@ def model_step(s: Setup, state: TrainState, hp: HParams, slots: tuple[jax.Array,
     return state.replace(model=model.replace(params=params, opt_state=opt_state)), losses.mean()
 
 
-def joint_step(s: Setup, state: TrainState, hp: HParams, start: jax.Array, key: jax.Array, policy_ref: pol.PolicyParams):
+def joint_step(s: Setup, state: TrainState, hp: HParams, start: jax.Array, key: jax.Array, policy_ref: pol.PolicyParams,
+               members: jax.Array | None = None):
     """OLBO's step of :func:`olbo_jax.policy_phases.imagined_iteration`: one TRPO step of ``pi~ = (pi, M)``
     jointly (appendix E.1) on a fresh batch of its own rollouts from ``start`` ``[B, obs_dim]``.
 
@@ -68,14 +69,15 @@ def joint_step(s: Setup, state: TrainState, hp: HParams, start: jax.Array, key: 
     the previous batch, the step, then the value function refitted to this batch (the linear baseline, or
     with ``value_fn`` mlp the MLP ``V``, its GAE bootstrapped at the imagined horizon:
     :func:`olbo_jax.policy_phases.refit`). ``policy_ref`` is ``pi_k``, the
-    centre of the optional neighbourhood ``d_KL(pi, pi_k) <= kl_radius`` of eq. (4.3).
+    centre of the optional neighbourhood ``d_KL(pi, pi_k) <= kl_radius`` of eq. (4.3). ``members``: the
+    elites the rollouts draw their members from (``None``: all; :func:`joint_phase`).
     """
     params = augmented.AugmentedParams(state.policy, state.model.params, state.model_log_std)
     normaliser = state.model.normaliser
     batch, member = augmented.imagine(
         params, state.obs_norm, normaliser, s.env.reward, start, key,
         horizon=s.config.imagine_horizon, member_mode=s.config.imagine_member, obs_bound=hp.imagine_obs_bound,
-        unroll=s.config.imagine_unroll,
+        unroll=s.config.imagine_unroll, members=members,
     )
     features, values, adv, returns = policy_phases.advantages(s, state, hp, batch)
     new, trpo_state, info = augmented.trpo_step(
@@ -99,12 +101,13 @@ def joint_step(s: Setup, state: TrainState, hp: HParams, start: jax.Array, key: 
     return state, batch, info, metrics
 
 
-def joint_round(s: Setup, state: TrainState, hp: HParams, policy_ref, slots) -> tuple[TrainState, Metrics]:
-    """``olbo_model_steps`` model-learning steps on real data, then ``olbo_trpo_steps`` joint TRPO steps."""
+def joint_round(s: Setup, state: TrainState, hp: HParams, policy_ref, slots, members=None) -> tuple[TrainState, Metrics]:
+    """``olbo_model_steps`` model-learning steps on real data, then ``olbo_trpo_steps`` joint TRPO steps (their
+    rollouts drawing from ``members``, the elites, where given)."""
     state, losses = jax.lax.scan(
         lambda st, _: model_step(s, st, hp, slots), state, None, length=s.config.olbo_model_steps
     )
-    step = functools.partial(joint_step, policy_ref=policy_ref)
+    step = functools.partial(joint_step, policy_ref=policy_ref, members=members)
     state, m = jax.lax.scan(
         lambda st, _: policy_phases.imagined_iteration(s, st, hp, step), state, None, length=s.config.olbo_trpo_steps
     )
@@ -116,17 +119,24 @@ def joint_phase(s: Setup, state: TrainState, hp: HParams) -> tuple[TrainState, M
 
     ``800 / 10 = 80`` rounds of (40 model steps, 10 TRPO steps on ``pi~``) at the paper's sizes. The policy
     at the phase's start is ``pi_k``, the centre of the optional neighbourhood of eq. (4.3).
+
+    With ``model_elites`` > 0 the members are ranked once, at the phase's start (after the stage's fit, as
+    the warm start ranks them, :func:`olbo_jax.phases.elites`), and every joint rollout draws from those
+    elites. The model steps still train every member on its own loss, without early stopping (their draws
+    are OLBO's own, :func:`model_step`); a member left out of the rollouts takes no joint step (its block of
+    the surrogate's gradient is 0). The ranking is not redone as the rounds move the model.
     """
     eligible = dynamics.window_starts(state.buffer, s.dyn_config)
     slots = (jnp.nonzero(eligible, size=eligible.shape[0], fill_value=0)[0], jnp.maximum(eligible.sum(), 1))
     policy_ref = state.policy
+    members, elite_metrics = phases.elites(s, state, hp)
     state, m = jax.lax.scan(
-        lambda st, _: joint_round(s, st, hp, policy_ref, slots), state, None, length=s.config.olbo_rounds
+        lambda st, _: joint_round(s, st, hp, policy_ref, slots, members), state, None, length=s.config.olbo_rounds
     )
     metrics = policy_phases.phase_metrics(m, (state.policy, state.model.params, state.model_log_std))
     if policy_phases.masks_steps(s):  # the warm start's key; the joint phase is neither limited nor validated
         metrics["trpo_steps_taken"] = jnp.ones(())
-    return state, {**metrics, "olbo_joint": jnp.ones(())}
+    return state, {**metrics, **elite_metrics, "olbo_joint": jnp.ones(())}
 
 
 def warmup_phase(s: Setup, state: TrainState, hp: HParams) -> tuple[TrainState, Metrics]:

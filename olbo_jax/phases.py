@@ -138,16 +138,46 @@ def dg_extra_loss(s: Setup, state: TrainState, hp: HParams):
     )
 
 
+def model_norm_index(s: Setup, hp: HParams) -> jax.Array | None:
+    """The run's model-loss norm as a traced index (``mb-trpo`` over several norms), else ``None``: the
+    static ``dyn_config.norm``."""
+    return hp.model_loss if s.config.traced_model_loss else None
+
+
+def elites(s: Setup, state: TrainState, hp: HParams) -> tuple[jax.Array | None, Metrics]:
+    """The members imagination draws from, ``[model_elites]`` int32, and ``model_elite_holdout_loss``; with
+    ``model_elites`` 0, ``(None, {})``: every member, and the program without the lever.
+
+    PETS' and MBPO's elites (Chua et al. 2018; Janner et al. 2019): the ``model_elites`` members of lowest
+    held-out one-step loss (the run's loss norm; :func:`olbo_jax.dynamics.holdout_error`), ranked from the
+    model and buffer in ``state`` (a policy phase calls it once, after the stage's fit), ties by index
+    (:func:`olbo_jax.dynamics.elite_members`). Nothing is stored: the checkpointed state is the one without
+    the lever.
+    """
+    if not s.config.uses_elites:
+        return None, {}
+    norm = model_norm_index(s, hp)
+    errors = dynamics.holdout_error(state.model.params, state.model.normaliser, state.buffer, s.dyn_config,
+                                    s.dyn_config.norm if norm is None else norm)
+    members = dynamics.elite_members(errors, s.config.model_elites)
+    return members, {"model_elite_holdout_loss": errors[members].mean()}
+
+
 def fit_model(s: Setup, state: TrainState, hp: HParams, stage: jax.Array | None = None) -> tuple[TrainState, Metrics]:
     """Phase 2: the ensemble on the buffer with the algorithm's norm (section 4.1, E.4.2), plus D^G if on.
 
     With D^G on, the bounds (eqs. (4.7), (4.8), (4.2)) of the fitted model are measured on
     ``model_batch_size`` real transitions drawn from the buffer.
+
+    With ``model_eval_every`` > 0 the fit stops each member early on its held-out loss (patience
+    ``hp.model_patience``, traced; :func:`olbo_jax.dynamics.fit`) and returns each member's best-held-out
+    params, whose loss ``model_holdout_loss`` is; ``model_steps_taken`` is the fraction of the fit's steps
+    the members trained, averaged over them.
     """
     state, key = split(state)
     model, m = dynamics.fit(
         state.model, state.buffer, key,
-        dynamics.FitHParams(learning_rate=hp.model_lr, norm_index=hp.model_loss if s.config.traced_model_loss else None),
+        dynamics.FitHParams(learning_rate=hp.model_lr, norm_index=model_norm_index(s, hp), patience=hp.model_patience),
         config=s.dyn_config, num_steps=s.fit_steps, extra_loss=dg_extra_loss(s, state, hp),
     )
     metrics = {
@@ -156,6 +186,8 @@ def fit_model(s: Setup, state: TrainState, hp: HParams, stage: jax.Array | None 
         "model_holdout_loss_before": m["holdout_loss_before_mean"],
         "finite_model": all_finite(model.params),
     }
+    if s.dyn_config.eval_every > 0:
+        metrics["model_steps_taken"] = m["steps_taken_mean"]
     if s.use_dg:
         real = buffer_lib.sample(state.buffer, jax.random.fold_in(key, 1), s.config.model_batch_size)
         metrics.update(discrepancy.bound_metrics(

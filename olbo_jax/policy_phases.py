@@ -20,6 +20,8 @@ hyperparameters), and :func:`phase_metrics` (a phase's metrics from its iteratio
 
 from __future__ import annotations
 
+import functools
+
 import jax
 import jax.numpy as jnp
 
@@ -29,7 +31,7 @@ from olbo_jax import policy as pol
 from olbo_jax import rollout
 from olbo_jax import trpo as trpo_lib
 from olbo_jax.config import HParams
-from olbo_jax.phases import all_finite, mean_policy
+from olbo_jax.phases import all_finite, elites, mean_policy
 from olbo_jax.train_state import COUNTS, Metrics, Setup, TrainState, split
 
 
@@ -101,14 +103,16 @@ def _trpo_metrics(info: trpo_lib.TRPOInfo) -> Metrics:
     }
 
 
-def policy_step(s: Setup, state: TrainState, hp: HParams, start: jax.Array, key: jax.Array):
+def policy_step(s: Setup, state: TrainState, hp: HParams, start: jax.Array, key: jax.Array,
+                members: jax.Array | None = None):
     """MB-TRPO's step of :func:`imagined_iteration`: the policy's imagined batch ``[B, T, ...]`` from
-    ``start`` ``[B, obs_dim]`` (E.4.3), then :func:`batch_update` on it, its trajectories weighted by
+    ``start`` ``[B, obs_dim]`` (E.4.3), its members drawn from ``members`` (the elites, ``None``: all;
+    :func:`olbo_jax.phases.elites`), then :func:`batch_update` on it, its trajectories weighted by
     :func:`trajectory_weights`; ``-> (state, batch, TRPOInfo, metrics)``."""
     batch = dynamics.imagine(
         state.model.params, state.model.normaliser, pol.policy_fn, (state.policy, state.obs_norm),
         s.env.reward, start, key, horizon=s.config.imagine_horizon, member_mode=s.config.imagine_member,
-        obs_bound=hp.imagine_obs_bound, unroll=s.config.imagine_unroll,
+        obs_bound=hp.imagine_obs_bound, unroll=s.config.imagine_unroll, members=members,
     )
     state, info, metrics = batch_update(s, state, hp, batch, real=False, weights=trajectory_weights(s, hp))
     return state, batch, info, metrics
@@ -200,10 +204,19 @@ def imagined_policy_phase(s: Setup, state: TrainState, hp: HParams, stage: jax.A
     """Phase 3 of MB-TRPO: ``trpo_iters_per_stage`` TRPO steps of the policy, each on a fresh imagined batch
     of ``trpo_batch_size`` samples started from buffer states (E.4.3: 100 steps of 4000); with a
     ``trpo_step_limit`` or ``trpo_validate_every`` > 0, the masked scan (:func:`masked_iterations`), else the
-    plain one."""
+    plain one.
+
+    With ``model_elites`` > 0 the phase ranks the members once, at its start (after the stage's fit), and
+    every batch, and the validation, uses the elites alone (:func:`olbo_jax.phases.elites`; the metric
+    ``model_elite_holdout_loss``)."""
+    members, elite_metrics = elites(s, state, hp)
+    step = policy_step if members is None else functools.partial(policy_step, members=members)
     if masks_steps(s):
-        return masked_iterations(s, state, hp)
-    return _iterations(s, state, hp, imagined_iteration, s.config.trpo_iters_per_stage, True)
+        state, metrics = masked_iterations(s, state, hp, step=step, members=members)
+    else:
+        iteration = lambda s_, st, hp_: imagined_iteration(s_, st, hp_, step)  # noqa: E731
+        state, metrics = _iterations(s, state, hp, iteration, s.config.trpo_iters_per_stage, True)
+    return state, {**metrics, **elite_metrics}
 
 
 def masks_steps(s: Setup) -> bool:
@@ -212,7 +225,7 @@ def masks_steps(s: Setup) -> bool:
     return s.config.trpo_validate_every > 0 or s.config.uses_step_limit
 
 
-def masked_iterations(s: Setup, state: TrainState, hp: HParams):
+def masked_iterations(s: Setup, state: TrainState, hp: HParams, step=policy_step, members: jax.Array | None = None):
     """:func:`imagined_iteration`'s TRPO steps, stopped at the first of ``hp.trpo_step_limit`` steps applied
     (0: no limit) and a failed check of ME-TRPO's validation (with ``trpo_validate_every`` > 0,
     :func:`validation`).
@@ -220,16 +233,17 @@ def masked_iterations(s: Setup, state: TrainState, hp: HParams):
     The scan keeps its static length ``trpo_iters_per_stage``: a step after the stop is computed and dropped
     (a masked step, which under ``vmap`` is what any per-run stop costs; so is the key it drew: a run stopped
     after k steps ends the phase in the state a phase of k steps ends in), its KL and acceptance count as 0,
-    and ``trpo_steps_taken`` is the fraction of the stage's steps that were applied.
+    and ``trpo_steps_taken`` is the fraction of the stage's steps that were applied. ``step`` is
+    :func:`imagined_iteration`'s, ``members`` the elites the validation scores (``None``: all).
     """
     length = s.config.trpo_iters_per_stage
     limit = jnp.where(hp.trpo_step_limit > 0, hp.trpo_step_limit, length)
-    check, first = validation(s, state, hp)
+    check, first = validation(s, state, hp, members)
 
     def iteration(carry, i):
         st, last, stopped = carry
         stopped = stopped | (i >= limit)
-        new, m = imagined_iteration(s, st, hp)
+        new, m = imagined_iteration(s, st, hp, step)
         keep = lambda old, upd: jnp.where(stopped, old, upd)  # noqa: E731
         st = jax.tree_util.tree_map(keep, st, new)
         m = {**m, "kl": jnp.where(stopped, 0.0, m["kl"]), "accepted": jnp.where(stopped, 0.0, m["accepted"]),
@@ -241,7 +255,7 @@ def masked_iterations(s: Setup, state: TrainState, hp: HParams):
     return state, phase_metrics(m, state.policy, True)
 
 
-def validation(s: Setup, state: TrainState, hp: HParams):
+def validation(s: Setup, state: TrainState, hp: HParams, members: jax.Array | None = None):
     """ME-TRPO's validation (Kurutach et al. 2018, 4.2) as ``(check, first)``: ``check(st, i, last) ->
     (now, failed)`` after step ``i``, ``first`` the scores at the phase's start; with ``trpo_validate_every``
     0, a check that never fails and scores nothing.
@@ -252,6 +266,9 @@ def validation(s: Setup, state: TrainState, hp: HParams):
     policy updates. The validation's start states are drawn once a stage from the buffer
     (``imagined_trajectories`` of them), from a key folded out of the run's, which the steps' draws do not
     see: a validation that never stops (fraction 0) trains what the phase trains without it.
+
+    With the elites (``members`` ``[k]``, :func:`olbo_jax.phases.elites`) only they are scored, and the
+    fraction is of them: the members the batches are imagined in are those the policy could exploit.
     """
     every = s.config.trpo_validate_every
     if every == 0:
@@ -263,7 +280,8 @@ def validation(s: Setup, state: TrainState, hp: HParams):
     def returns(st: TrainState) -> jax.Array:
         return dynamics.member_returns(
             st.model.params, st.model.normaliser, mean_policy, (st.policy, st.obs_norm),
-            s.env.reward, start, k_returns, horizon=s.config.imagine_horizon, obs_bound=hp.imagine_obs_bound)
+            s.env.reward, start, k_returns, horizon=s.config.imagine_horizon, obs_bound=hp.imagine_obs_bound,
+            members=members)
 
     def check(st: TrainState, i: jax.Array, last: jax.Array):
         due = (i + 1) % every == 0  # the scan's index, the same in every run: a real branch under vmap

@@ -119,6 +119,7 @@ def dynamics_config(config: Config, env) -> dynamics.DynamicsConfig:
         holdout_every=10 if config.buffer_stages * config.episodes_per_stage >= 20 else 2,
         holdout_block=config.episode_length,
         update_normaliser_every_stage=config.update_normaliser_every_stage,
+        eval_every=config.model_eval_every,
     )
 
 
