@@ -158,8 +158,8 @@ class Config:
         "steps draw their members from them (0: all members)", range=_AT_LEAST_0)
     model_eval_every: int = _field(
         0, "early stopping of the model's fit: every N gradient steps each member's held-out loss is measured, its "
-        "best params kept, and a member with model-patience evaluations in a row without improvement is frozen; "
-        "the fit returns each member's best (0: off, every step trained)", range=_AT_LEAST_0)
+        "best params kept, and a member with more than model-patience evaluations in a row without improvement is "
+        "frozen; the fit returns each member's best (0: off, every step trained)", range=_AT_LEAST_0)
     imagine_member: str = _field(
         "random", "the member an imagined step takes: random (a fresh draw each step, as ME-TRPO) or fixed (one "
         "draw per trajectory)")
@@ -284,8 +284,8 @@ class Config:
         0.0, "the imagined trajectories of a TRPO batch that count, at most trpo-batch-size / imagine-horizon "
         "(the static maximum, every one imagined: the later ones weigh 0)", _COUNT)
     model_patience: tuple[float, ...] = _sweepable(
-        5.0, "model-eval-every: a member is frozen at its this-many-th evaluation in a row without a lower held-out "
-        "loss (0: at its first)", Range("a whole number >= 0", lambda v: v >= 0 and float(v).is_integer()))
+        5.0, "model-eval-every: the evaluations in a row without a lower held-out loss a member tolerates before it "
+        "is frozen (0: frozen at its first; MBPO: 5)", Range("a whole number >= 0", lambda v: v >= 0 and float(v).is_integer()))
 
     # host loop
     checkpoint_every: int = _field(1, "save a checkpoint every this many stages", range=_POSITIVE)

@@ -12,8 +12,8 @@ training slots at the first fit (:mod:`olbo_jax.dynamics.model`).
 
 Early stopping (``DynamicsConfig.eval_every`` > 0; 0, the default, is the fit above to the bit). Every
 ``eval_every`` steps each member's held-out error is measured (:func:`holdout_error`); each member keeps a
-snapshot of its best-held-out params, and a member with ``FitHParams.patience`` evaluations in a row
-without improvement is frozen for the rest of the fit; the fit returns each member's best snapshot. This is
+snapshot of its best-held-out params, and a member with more than ``FitHParams.patience`` evaluations in a
+row without improvement is frozen for the rest of the fit; the fit returns each member's best snapshot. This is
 the held-out early stopping of the MBPO and PETS code (Janner et al. 2019; Chua et al. 2018), per member
 (:func:`_train_early_stopping`).
 
@@ -117,9 +117,9 @@ class FitHParams:
       norm_index: ``None`` (the loss is ``DynamicsConfig.norm``) or an int32 scalar indexing :data:`NORMS`:
         the loss then is a traced choice, so runs with different losses share one program (a sweep over
         ``mse``, ``l2`` and ``l1`` in one vmap; :func:`error_norm`).
-      patience: with ``DynamicsConfig.eval_every`` > 0, a member is frozen at its ``patience``-th evaluation
-        in a row without a lower held-out error (0: at its first); a scalar, read by nothing else, so it
-        sets no shape and a sweep over it is a ``vmap``.
+      patience: with ``DynamicsConfig.eval_every`` > 0, the evaluations in a row without a lower held-out
+        error a member tolerates; it is frozen at the next (0: at its first miss; MBPO's
+        ``max_epochs_since_update``, 5). A scalar that sets no shape: a sweep over it is a ``vmap``.
     """
 
     learning_rate: jax.Array | float = 1e-3
@@ -309,8 +309,8 @@ def fit(
     visits each slot once (:func:`_train`). The order is drawn once per fit and reused by its epochs
     ("shuffle once"; a fresh sort per epoch would cost a sort of the whole buffer per step under ``vmap``).
     Held-out error: the one-step loss on the held-out slots (:func:`holdout_mask`), before and after.
-    Early stopping (``config.eval_every`` > 0, :func:`_train_early_stopping`): each member stops at
-    ``hparams.patience`` evaluations without a better held-out error and the fit returns each member's
+    Early stopping (``config.eval_every`` > 0, :func:`_train_early_stopping`): each member stops after
+    more than ``hparams.patience`` evaluations in a row without a better held-out error and the fit returns each member's
     best-held-out params; ``holdout_loss`` is then theirs.
 
     Args:
@@ -427,8 +427,8 @@ def _train_early_stopping(
     2018), per member. After every ``eval_every``-th step each member's held-out error
     ``e_k = holdout_error(theta_k)`` (:func:`holdout_error`) is compared with its best so far ``b``
     (``b_0`` the error of the params the fit starts from, the first snapshot); ``e_k < b`` snapshots the
-    member's params and resets its count of evaluations without improvement, else the count grows, and at
-    ``hparams.patience`` (traced; 0 freezes at the first miss) the member is frozen: its params and Adam
+    member's params and resets its count of evaluations without improvement, else the count grows, and once it
+    exceeds ``hparams.patience`` (traced; 0 freezes at the first miss) the member is frozen: its params and Adam
     moments stay as they are for the rest of the fit (Adam's step count, a scalar shared by the members,
     runs on). After the last step the final params are scored once more, and each member returns the better
     of them and its best snapshot, so its ``holdout_loss`` is ``min(b_0, e_1, ..., e_final)``.
@@ -457,7 +457,7 @@ def _train_early_stopping(
         best_params = _masked(improved, params, best_params)
         best = jnp.where(improved, err, best)
         misses = jnp.where(improved, 0, misses + 1)
-        active = active & ~((misses > 0) & (misses.astype(jnp.float32) >= hparams.patience))
+        active = active & ~(misses.astype(jnp.float32) > hparams.patience)
         return (best_params, best, misses, active), err
 
     def skip(carry):
