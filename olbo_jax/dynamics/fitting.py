@@ -120,11 +120,12 @@ class FitHParams:
       patience: with ``DynamicsConfig.eval_every`` > 0, the evaluations in a row without a lower held-out
         error a member tolerates; it is frozen at the next (0: at its first miss; MBPO's
         ``max_epochs_since_update``, 5). A scalar that sets no shape: a sweep over it is a ``vmap``.
+        ``None`` (no leaf, so a fit without early stopping vmaps as before): :data:`DEFAULT_PATIENCE`.
     """
 
     learning_rate: jax.Array | float = 1e-3
     norm_index: jax.Array | None = None
-    patience: jax.Array | float = 5.0
+    patience: jax.Array | float | None = None
 
 
 @struct.dataclass
@@ -142,6 +143,9 @@ class DynamicsState:
     opt_state: optax.OptState
     normaliser: Normaliser
     num_fits: jax.Array
+
+
+DEFAULT_PATIENCE = 5.0  # FitHParams.patience's None: MBPO's max_epochs_since_update
 
 
 def _optimizer() -> optax.GradientTransformation:
@@ -444,6 +448,7 @@ def _train_early_stopping(
       steps each member trained), ``steps_taken_mean``, ``holdout_evals`` ``[num_steps // eval_every, E]``.
     """
     every, e = config.eval_every, config.ensemble_size
+    patience = DEFAULT_PATIENCE if hparams.patience is None else hparams.patience
     held = buffer_lib.valid_mask(buf) & jnp.asarray(holdout_mask(config, buf.capacity))
     blind = ~held.any()  # no held-out data: nothing to stop on
 
@@ -457,7 +462,7 @@ def _train_early_stopping(
         best_params = _masked(improved, params, best_params)
         best = jnp.where(improved, err, best)
         misses = jnp.where(improved, 0, misses + 1)
-        active = active & ~(misses.astype(jnp.float32) > hparams.patience)
+        active = active & ~(misses.astype(jnp.float32) > patience)
         return (best_params, best, misses, active), err
 
     def skip(carry):
