@@ -23,6 +23,8 @@ H1000 = {"episode_length": 1000, "episodes_per_stage": 25, "imagine_horizon": 20
 SEARCH_SEEDS = tuple(range(8))
 HELDOUT_SEEDS = tuple(range(100, 110))
 _VALIDATED = {"trpo_batch_size": 40_000, "trpo_validate_every": 10, "trpo_validation_fraction": (0.0, 0.7)}
+_SHORT = {"episodes_per_stage": 10, "buffer_stages": 20, "trpo_batch_size": 40_000, "value_fn": "mlp",
+          "gae_lambda": (0.95,)}
 SEARCH_ROUNDS = {
     "r1": (
         ("base", 8, {"gae_lambda": (0.95, 1.0), "imagine_obs_bound": (0.0, 10.0)}),
@@ -34,6 +36,14 @@ SEARCH_ROUNDS = {
     # linear baseline at 10x the imagined samples, each with and without SLBO's entropy bonus; GAE lambda 0.95
     "r2": tuple((f"b40k-{value}", 8, {"trpo_batch_size": 40_000, "value_fn": value, "gae_lambda": (0.95,),
                                       "entropy_coef": (0.0, 0.005)}) for value in ("mlp", "linear")),
+    # r3: the model's quality at r1's shorter stages (10k real steps, all data kept), with the MLP critic:
+    # without the model levers, and with 7 members of which the 5 best-validating imagine, each member's fit
+    # stopped early on its held-out loss (checked every 50 of a stage's 782 steps, MBPO's patience of 5)
+    "r3": (
+        ("s10k-mlp", 20, {**_SHORT, "entropy_coef": (0.0, 0.005)}),
+        ("s10k-mlp-e7-elites5-es", 20, {**_SHORT, "ensemble_size": 7, "model_elites": 5, "model_eval_every": 50,
+                                        "model_patience": (5.0,), "entropy_coef": (0.0, 0.005)}),
+    ),
 }
 SEARCH_ARMS = tuple((f"{rnd}-{arm}", stages, overrides) for rnd, arms in SEARCH_ROUNDS.items()
                     for arm, stages, overrides in arms)
