@@ -163,10 +163,18 @@ class Config:
     trpo_validate_every: int = _field(
         0, "ME-TRPO's ensemble validation: every N TRPO steps of a stage's imagined policy phase, the mean action's "
         "imagined return under each model member alone is compared with the last check's; once fewer than "
-        "trpo-validation-fraction of the members improve, the stage takes no more TRPO steps (0: off, every step taken)",
+        "trpo-validation-fraction of the members improve, the stage (with model-policy-rounds: the round, whose model "
+        "the next round refits) takes no more TRPO steps (0: off, every step taken)",
         range=_AT_LEAST_0)
     trpo_iters_per_stage: int = _field(100, "TRPO steps a stage takes on imagined data (E.4.3)", range=_POSITIVE,
                                        quick=20, smoke=3)
+    # SLBO's schedule (Luo et al. 2019; facebookresearch/slbo: 20 rounds of 100 model steps and 40 TRPO steps);
+    # stage.py's module docstring, policy_phases.imagined_policy_phase
+    model_policy_rounds: int = _field(
+        1, "rounds of a stage's imagined policy phase: each fits the model for ceil(its fit steps / N) steps, then "
+        "takes trpo-iters-per-stage / N TRPO steps (SLBO alternates 20 such rounds a stage; 1: one fit, then every "
+        "step); mb-trpo's stages and olbo's warm-up stages, not olbo's joint stages (which alternate already) nor "
+        "mf-trpo (no model)", range=_POSITIVE)
     trpo_batch_size: int = _field(4000, "imagined samples of a TRPO step (E.4.3)", range=_POSITIVE,
                                   quick=2000, smoke=80)
     imagine_horizon: int = _field(200, "steps of an imagined trajectory (E.4.3)", range=_POSITIVE,
@@ -269,8 +277,9 @@ class Config:
         0.0, "the TRPO surrogate's bonus of this times the mean entropy of the policy (SLBO: 0.005; 0: none); "
         "mb-trpo's and mf-trpo's steps and olbo's warm start, not olbo's joint steps", _AT_LEAST_0)
     trpo_step_limit: tuple[float, ...] = _sweepable(
-        0.0, "TRPO steps a stage's imagined policy phase applies, at most trpo-iters-per-stage (the static "
-        "maximum, every step computed: the later ones dropped)", _COUNT)
+        0.0, "TRPO steps a stage's imagined policy phase applies (each round's, with model-policy-rounds), at most "
+        "trpo-iters-per-stage / model-policy-rounds (the static maximum, every step computed: the later ones "
+        "dropped)", _COUNT)
     trpo_trajectory_limit: tuple[float, ...] = _sweepable(
         0.0, "the imagined trajectories of a TRPO batch that count, at most trpo-batch-size / imagine-horizon "
         "(the static maximum, every one imagined: the later ones weigh 0)", _COUNT)
@@ -333,6 +342,11 @@ class Config:
     def uses_trajectory_limit(self) -> bool:
         """Some run's TRPO batches weigh fewer trajectories than imagined (a static check): the weighted step."""
         return any(v != 0 for v in self.trpo_trajectory_limit)
+
+    @property
+    def trpo_iters_per_round(self) -> int:
+        """TRPO steps of one of a stage's ``model_policy_rounds`` rounds (all ``trpo_iters_per_stage`` at 1)."""
+        return self.trpo_iters_per_stage // self.model_policy_rounds
 
     @property
     def olbo_rounds(self) -> int:
@@ -550,7 +564,20 @@ def validate(config: Config) -> None:
         "trpo_batch_size",
         f"must be a multiple of imagine-horizon ({config.imagine_horizon}), got {config.trpo_batch_size}",
     )
-    for name, most, what in (("trpo_step_limit", config.trpo_iters_per_stage, "trpo-iters-per-stage"),
+    # before the step limit's bound, which is a round's steps; an algorithm without a model has no rounds
+    _require(
+        config.is_model_based or config.model_policy_rounds == 1,
+        "model_policy_rounds", f"{config.algo} has no model to fit between its TRPO steps (it must be 1)",
+    )
+    _require(
+        config.trpo_iters_per_stage % config.model_policy_rounds == 0,
+        "model_policy_rounds",
+        f"must divide trpo-iters-per-stage ({config.trpo_iters_per_stage}) into rounds of as many TRPO steps, "
+        f"got {config.model_policy_rounds}",
+    )
+    per_round = ("trpo-iters-per-stage / model-policy-rounds" if config.model_policy_rounds > 1
+                 else "trpo-iters-per-stage")
+    for name, most, what in (("trpo_step_limit", config.trpo_iters_per_round, per_round),
                              ("trpo_trajectory_limit", config.imagined_trajectories,
                               "trpo-batch-size / imagine-horizon")):
         top = max(getattr(config, name))

@@ -14,6 +14,9 @@ for the first ``warmup_stages`` stages (3, "9e4 steps"), then alternates, in eac
 Phase 2 (the full fit) still runs in joint stages: it first fits the model, as moved by the last stage's
 joint steps, to the newly collected data, and the alternation starts from there. The choice of phase 3 is
 a ``lax.cond`` on the stage counter, so a sweep stays one program (:func:`policy_phase`).
+``model_policy_rounds`` (SLBO's schedule) splits the warm start's stages into rounds of fit and TRPO steps,
+as L1-MB-TRPO's; a joint stage, which alternates already, ignores it: its phase 2 is the whole fit
+(:func:`model_phase`) and its rounds' metrics are 0.
 
 A joint TRPO step is MB-TRPO's iteration (:func:`olbo_jax.policy_phases.imagined_iteration`: start states
 from the buffer, the batch's metrics, D^G's critic) with :func:`joint_step` in place of the policy's: the
@@ -126,6 +129,8 @@ def joint_phase(s: Setup, state: TrainState, hp: HParams) -> tuple[TrainState, M
     metrics = policy_phases.phase_metrics(m, (state.policy, state.model.params, state.model_log_std))
     if policy_phases.masks_steps(s):  # the warm start's key; the joint phase is neither limited nor validated
         metrics["trpo_steps_taken"] = jnp.ones(())
+    if s.config.model_policy_rounds > 1:  # the warm start's rounds; the joint phase alternates its own way
+        metrics.update({k: jnp.zeros(()) for k in policy_phases.ROUNDS_ONLY})
     return state, {**metrics, "olbo_joint": jnp.ones(())}
 
 
@@ -133,6 +138,19 @@ def warmup_phase(s: Setup, state: TrainState, hp: HParams) -> tuple[TrainState, 
     """OLBO's warm start: exactly L1-MB-TRPO's policy phase; the joint-only metrics are 0."""
     state, metrics = policy_phases.imagined_policy_phase(s, state, hp)
     return state, {**metrics, **{k: jnp.zeros(()) for k in JOINT_ONLY}}
+
+
+def model_phase(s: Setup, state: TrainState, hp: HParams, stage: jax.Array | None = None) -> tuple[TrainState, Metrics]:
+    """Phase 2 of OLBO with ``model_policy_rounds`` > 1: a warm-up stage's fit is its first round's
+    (:func:`olbo_jax.phases.round_fit_steps`), a joint stage's E.4.2's whole fit, as without rounds; a
+    ``lax.cond`` on the stage counter as in :func:`policy_phase`. (With one round the two are one:
+    :func:`olbo_jax.phases.fit_model` itself is phase 2.)"""
+    return jax.lax.cond(
+        (state.stage if stage is None else stage) < s.config.warmup_stages,
+        lambda st: phases.fit_model(s, st, hp),
+        lambda st: phases.fit_model(s, st, hp, num_steps=s.fit_steps),
+        state,
+    )
 
 
 def policy_phase(s: Setup, state: TrainState, hp: HParams, stage: jax.Array | None = None) -> tuple[TrainState, Metrics]:

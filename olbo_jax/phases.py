@@ -138,18 +138,40 @@ def dg_extra_loss(s: Setup, state: TrainState, hp: HParams):
     )
 
 
-def fit_model(s: Setup, state: TrainState, hp: HParams, stage: jax.Array | None = None) -> tuple[TrainState, Metrics]:
-    """Phase 2: the ensemble on the buffer with the algorithm's norm (section 4.1, E.4.2), plus D^G if on.
+def round_fit_steps(s: Setup) -> int:
+    """The gradient steps of one of a stage's ``model_policy_rounds`` R fits, ``ceil(s.fit_steps / R)`` (all
+    of E.4.2's ``s.fit_steps`` at R = 1): R rounds take ``R * ceil(s.fit_steps / R) >= s.fit_steps``."""
+    return -(-s.fit_steps // s.config.model_policy_rounds)
 
-    With D^G on, the bounds (eqs. (4.7), (4.8), (4.2)) of the fitted model are measured on
-    ``model_batch_size`` real transitions drawn from the buffer.
+
+def model_fit(s: Setup, state: TrainState, hp: HParams, num_steps: int) -> tuple[TrainState, jax.Array, Metrics]:
+    """One fit of the ensemble: :func:`dynamics.fit`'s ``num_steps`` Adam steps on the buffer with the
+    algorithm's norm, plus D^G if on (:func:`dg_extra_loss`), from a key split off the run's;
+    ``-> (state, that key, dynamics.fit's metrics)``.
+
+    Phase 2's, and with ``model_policy_rounds`` > 1 each later round's inside the policy phase
+    (:func:`olbo_jax.policy_phases.imagined_policy_phase`), of :func:`round_fit_steps` each.
     """
     state, key = split(state)
     model, m = dynamics.fit(
         state.model, state.buffer, key,
         dynamics.FitHParams(learning_rate=hp.model_lr, norm_index=hp.model_loss if s.config.traced_model_loss else None),
-        config=s.dyn_config, num_steps=s.fit_steps, extra_loss=dg_extra_loss(s, state, hp),
+        config=s.dyn_config, num_steps=num_steps, extra_loss=dg_extra_loss(s, state, hp),
     )
+    return state.replace(model=model), key, m
+
+
+def fit_model(s: Setup, state: TrainState, hp: HParams, stage: jax.Array | None = None, *,
+              num_steps: int | None = None) -> tuple[TrainState, Metrics]:
+    """Phase 2: the ensemble on the buffer with the algorithm's norm (section 4.1, E.4.2), plus D^G if on
+    (:func:`model_fit`), for ``num_steps`` steps (default :func:`round_fit_steps`: with
+    ``model_policy_rounds`` > 1 the first round's fit, whose metrics these are).
+
+    With D^G on, the bounds (eqs. (4.7), (4.8), (4.2)) of the fitted model are measured on
+    ``model_batch_size`` real transitions drawn from the buffer.
+    """
+    state, key, m = model_fit(s, state, hp, round_fit_steps(s) if num_steps is None else num_steps)
+    model = state.model
     metrics = {
         "model_train_loss": m["train_loss_mean"],
         "model_holdout_loss": m["holdout_loss_mean"],
@@ -162,7 +184,7 @@ def fit_model(s: Setup, state: TrainState, hp: HParams, stage: jax.Array | None 
             state.critic, model.params, model.normaliser, real, discount=hp.discount, delta=hp.kl_radius
         ))
         metrics["dg_active"] = (state.stage >= s.config.dg_critic_stages).astype(jnp.float32)
-    return state.replace(model=model), metrics
+    return state, metrics
 
 
 def evaluate(s: Setup, state: TrainState, hp: HParams, stage: jax.Array | None = None) -> tuple[TrainState, Metrics]:

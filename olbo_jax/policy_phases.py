@@ -25,6 +25,7 @@ import jax.numpy as jnp
 
 from olbo_jax import discrepancy
 from olbo_jax import dynamics
+from olbo_jax import phases
 from olbo_jax import policy as pol
 from olbo_jax import rollout
 from olbo_jax import trpo as trpo_lib
@@ -196,14 +197,55 @@ def _iterations(s: Setup, state: TrainState, hp: HParams, iteration, length: int
     return state, phase_metrics(m, state.policy, model_based)
 
 
+# metrics only a phase of several model_policy_rounds reports: its last round's fit (phase 2 reports the first's)
+ROUNDS_ONLY = ("model_train_loss_last_round", "model_holdout_loss_last_round")
+
+
 def imagined_policy_phase(s: Setup, state: TrainState, hp: HParams, stage: jax.Array | None = None):
     """Phase 3 of MB-TRPO: ``trpo_iters_per_stage`` TRPO steps of the policy, each on a fresh imagined batch
     of ``trpo_batch_size`` samples started from buffer states (E.4.3: 100 steps of 4000); with a
     ``trpo_step_limit`` or ``trpo_validate_every`` > 0, the masked scan (:func:`masked_iterations`), else the
-    plain one."""
+    plain one.
+
+    With ``model_policy_rounds`` R > 1, SLBO's schedule (Luo et al. 2019, whose code alternates 20 rounds of
+    100 model steps and 40 TRPO steps a stage): phase 2 fitted round 1's model, this phase takes round 1's
+    ``trpo_iters_per_round`` steps, then R - 1 rounds of (:func:`olbo_jax.phases.model_fit`, as many steps)
+    in one scan (:func:`_later_rounds`). A step limit and the validation act within each round. The
+    metrics are the stage's: means over every round's steps (``trpo_steps_taken`` the fraction of the
+    stage's steps applied), ``finite_policy`` over the policy and the model the phase moved, and the last
+    round's fit as :data:`ROUNDS_ONLY`.
+    """
+    state, m = imagined_steps(s, state, hp)
+    if s.config.model_policy_rounds == 1:
+        return state, phase_metrics(m, state.policy, True)
+    state, m, fit = _later_rounds(s, state, hp, m)
+    return state, {**phase_metrics(m, (state.policy, state.model.params), True), **fit}
+
+
+def imagined_steps(s: Setup, state: TrainState, hp: HParams) -> tuple[TrainState, Metrics]:
+    """One round's ``trpo_iters_per_round`` TRPO steps (a stage's at ``model_policy_rounds`` 1) on imagined
+    batches, masked (:func:`masked_iterations`) or plain; the metrics per iteration, leaves ``[iterations]``."""
     if masks_steps(s):
         return masked_iterations(s, state, hp)
-    return _iterations(s, state, hp, imagined_iteration, s.config.trpo_iters_per_stage, True)
+    return jax.lax.scan(lambda st, _: imagined_iteration(s, st, hp), state, None, length=s.config.trpo_iters_per_round)
+
+
+def _later_rounds(s: Setup, state: TrainState, hp: HParams, first: Metrics):
+    """Rounds 2..R of :func:`imagined_policy_phase`, each a fit then :func:`imagined_steps`, as one scan
+    (a Python loop would put R - 1 copies of the fit and of the TRPO scan in the program);
+    ``-> (state, every round's iteration metrics [trpo_iters_per_stage], the last fit's ROUNDS_ONLY)``.
+
+    Keys: each round's fit splits the run's key (:func:`olbo_jax.phases.model_fit`), then each of its TRPO
+    steps does, as phase 2 and round 1's steps do: the stream of a phase of hand-composed fits and steps.
+    """
+    def round_(st: TrainState, _):
+        st, _key, fit = phases.model_fit(s, st, hp, phases.round_fit_steps(s))
+        st, m = imagined_steps(s, st, hp)
+        return st, (m, fit["train_loss_mean"], fit["holdout_loss_mean"])
+
+    state, (m, train_loss, holdout_loss) = jax.lax.scan(round_, state, None, length=s.config.model_policy_rounds - 1)
+    m = {k: jnp.concatenate([first[k], v.reshape(-1, *v.shape[2:])]) for k, v in m.items()}  # rounds in order
+    return state, m, dict(zip(ROUNDS_ONLY, (train_loss[-1], holdout_loss[-1])))
 
 
 def masks_steps(s: Setup) -> bool:
@@ -212,17 +254,19 @@ def masks_steps(s: Setup) -> bool:
     return s.config.trpo_validate_every > 0 or s.config.uses_step_limit
 
 
-def masked_iterations(s: Setup, state: TrainState, hp: HParams):
+def masked_iterations(s: Setup, state: TrainState, hp: HParams) -> tuple[TrainState, Metrics]:
     """:func:`imagined_iteration`'s TRPO steps, stopped at the first of ``hp.trpo_step_limit`` steps applied
     (0: no limit) and a failed check of ME-TRPO's validation (with ``trpo_validate_every`` > 0,
-    :func:`validation`).
+    :func:`validation`); the metrics per iteration, as :func:`imagined_steps`'.
 
-    The scan keeps its static length ``trpo_iters_per_stage``: a step after the stop is computed and dropped
+    The scan keeps its static length ``trpo_iters_per_round`` (a stage's ``trpo_iters_per_stage`` with one
+    round; with several, the limit and the validation start afresh in each round, on its refitted model): a
+    step after the stop is computed and dropped
     (a masked step, which under ``vmap`` is what any per-run stop costs; so is the key it drew: a run stopped
     after k steps ends the phase in the state a phase of k steps ends in), its KL and acceptance count as 0,
     and ``trpo_steps_taken`` is the fraction of the stage's steps that were applied.
     """
-    length = s.config.trpo_iters_per_stage
+    length = s.config.trpo_iters_per_round
     limit = jnp.where(hp.trpo_step_limit > 0, hp.trpo_step_limit, length)
     check, first = validation(s, state, hp)
 
@@ -238,7 +282,7 @@ def masked_iterations(s: Setup, state: TrainState, hp: HParams):
         return (st, now, stopped | failed), m
 
     (state, _, _), m = jax.lax.scan(iteration, (state, first, jnp.array(False)), jnp.arange(length))
-    return state, phase_metrics(m, state.policy, True)
+    return state, m
 
 
 def validation(s: Setup, state: TrainState, hp: HParams):

@@ -166,9 +166,11 @@ def make_stage(config: Config, env) -> Stage:
     spec = s.spec
     if spec.policy_phase not in POLICY_PHASES:
         raise ValueError(f"{spec.name}: unknown policy phase {spec.policy_phase!r}; known: {', '.join(POLICY_PHASES)}")
+    # OLBO's joint stages fit as a stage without rounds does: its phase 2 switches on the stage counter
+    model_phase = olbo.model_phase if spec.policy_phase == "olbo" and config.model_policy_rounds > 1 else phases.fit_model
     functions = (
         phases.collect if spec.model else phases.skip,
-        phases.fit_model if spec.model else phases.skip,
+        model_phase if spec.model else phases.skip,
         POLICY_PHASES[spec.policy_phase],
         phases.evaluate,
     )
