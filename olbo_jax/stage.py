@@ -11,6 +11,15 @@
 4. **evaluate** the new policy on ``eval_episodes`` fresh real episodes with its mean action (these
    steps are not counted in ``env_steps``).
 
+``model_policy_rounds`` R (static, 1 by default; model-based algorithms only) is SLBO's schedule (Luo et al.
+2019, whose code alternates, per stage, 20 rounds of 100 model steps and 40 TRPO steps): phases 2 and 3
+become R rounds of (fit the model for ``ceil(fit steps / R)`` steps, then ``trpo_iters_per_stage / R`` TRPO
+steps), a stage's model taking ``R * ceil(fit steps / R)`` steps in all. The phases stay four programs:
+phase 2 fits round 1's model (its metrics and ``time_model`` are round 1's), phase 3 takes round 1's
+TRPO steps and then rounds 2..R in one scan (``time_policy`` includes their fits), reporting the last
+round's fit as ``model_train_loss_last_round`` and ``model_holdout_loss_last_round``. A step limit and the
+validation act within each round. OLBO's joint stages, which alternate already, ignore it.
+
 ``eval_with_collect`` (static, off by default; model-based algorithms only) moves phase 4 into the next
 stage's phase 1: one scan runs the ``episodes_per_stage`` exploration episodes and the ``eval_episodes``
 mean-action ones (OU sigma 0), and only the first reach the buffer, the normaliser, ``env_steps`` and
