@@ -171,10 +171,10 @@ class Config:
     # SLBO's schedule (Luo et al. 2019; facebookresearch/slbo: 20 rounds of 100 model steps and 40 TRPO steps);
     # stage.py's module docstring, policy_phases.imagined_policy_phase
     model_policy_rounds: int = _field(
-        1, "rounds of a stage's imagined policy phase: each fits the model for ceil(its fit steps / N) steps, then "
-        "takes trpo-iters-per-stage / N TRPO steps (SLBO alternates 20 such rounds a stage; 1: one fit, then every "
-        "step); mb-trpo's stages and olbo's warm-up stages, not olbo's joint stages (which alternate already) nor "
-        "mf-trpo (no model)", range=_POSITIVE)
+        1, "N rounds a stage of (fit the model for ceil(E.4.2's fit steps / N) Adam steps, then take "
+        "trpo-iters-per-stage / N TRPO steps), SLBO's schedule (its code: 20 rounds; 1: one fit, then every step); "
+        "mb-trpo's stages and olbo's warm-up stages, not olbo's joint stages (which alternate already) nor mf-trpo "
+        "(no model)", range=_POSITIVE)
     trpo_batch_size: int = _field(4000, "imagined samples of a TRPO step (E.4.3)", range=_POSITIVE,
                                   quick=2000, smoke=80)
     imagine_horizon: int = _field(200, "steps of an imagined trajectory (E.4.3)", range=_POSITIVE,

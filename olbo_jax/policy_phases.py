@@ -6,7 +6,8 @@ update (:func:`batch_update`: advantages from the baseline fitted on the previou
 baseline refitted to this batch):
 
 * MB-TRPO (:func:`imagined_iteration`): ``trpo_iters_per_stage`` steps (E.4.3: 100), each on
-  ``trpo_batch_size`` imagined samples (4000) started from buffer states;
+  ``trpo_batch_size`` imagined samples (4000) started from buffer states; with ``model_policy_rounds`` R > 1
+  (SLBO's schedule) in R rounds, the model refitted before each but the first (phase 2 fits that one);
 * MF-TRPO (:func:`real_iteration`): ``mf_iters_per_stage`` steps, each on ``mf_episodes_per_iter`` real
   episodes of the stochastic policy (4000 samples: 20 episodes of 200 steps), which spend the real sample
   budget a model-based stage collects: rllab's ``BatchPolopt.train`` loop with ``TRPO``. A real batch also
@@ -293,7 +294,8 @@ def validation(s: Setup, state: TrainState, hp: HParams):
     At the phase's start and after every ``trpo_validate_every`` steps, :func:`dynamics.member_returns`
     scores the mean action under each member alone; a check at which fewer than
     ``hp.trpo_validation_fraction`` of the members improve on the previous check stops the stage's
-    policy updates. The validation's start states are drawn once a stage from the buffer
+    policy updates (with ``model_policy_rounds`` > 1, the round's: each round checks its own refitted
+    model from its own start). The validation's start states are drawn once a round from the buffer
     (``imagined_trajectories`` of them), from a key folded out of the run's, which the steps' draws do not
     see: a validation that never stops (fraction 0) trains what the phase trains without it.
     """
