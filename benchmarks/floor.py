@@ -109,10 +109,11 @@ def before_step():
 
 
 def stepwise_imagine_scan(next_state, policy_fn, policy_params, reward_fn, normaliser, start_obs, key, *, horizon,
-                          ensemble_size, member_mode, obs_bound, keep_sample, unroll=1, members=None):
+                          ensemble_size, member_mode, obs_bound, keep_sample, unroll=1, members=None,
+                          num_members=None):
     """:func:`olbo_jax.dynamics.imagine_scan` before it drew its randomness ahead of the scan (its code), which
     drew from every member (``members`` is the elites' option, which it predates: ``None`` only)."""
-    if members is not None:
+    if members is not None or num_members is not None:
         raise ValueError("the stepwise scan draws from every member")
     import jax
     import jax.numpy as jnp

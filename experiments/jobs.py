@@ -36,13 +36,15 @@ SEARCH_ROUNDS = {
     # linear baseline at 10x the imagined samples, each with and without SLBO's entropy bonus; GAE lambda 0.95
     "r2": tuple((f"b40k-{value}", 8, {"trpo_batch_size": 40_000, "value_fn": value, "gae_lambda": (0.95,),
                                       "entropy_coef": (0.0, 0.005)}) for value in ("mlp", "linear")),
-    # r3: the model's quality at r1's shorter stages (10k real steps, all data kept), with the MLP critic:
-    # without the model levers, and with 7 members of which the 5 best-validating imagine, each member's fit
-    # stopped early on its held-out loss (checked every 50 of a stage's 782 steps, MBPO's patience of 5)
+    # r3: the model's quality and SLBO's schedule at r1's shorter stages (10k real steps, all data kept), with
+    # the MLP critic: without the levers; 7 members, each fit stopped early on its held-out loss (checked
+    # every 50 of a stage's 782 steps, MBPO's patience of 5), imagining in the 5 best-validating or in all 7
+    # (the number of elites is traced); the stage as 5 rounds of (a fifth of the fit, 20 TRPO steps)
     "r3": (
         ("s10k-mlp", 20, {**_SHORT, "entropy_coef": (0.0, 0.005)}),
-        ("s10k-mlp-e7-elites5-es", 20, {**_SHORT, "ensemble_size": 7, "model_elites": 5, "model_eval_every": 50,
-                                        "model_patience": (5.0,), "entropy_coef": (0.0, 0.005)}),
+        ("s10k-mlp-e7-es", 20, {**_SHORT, "ensemble_size": 7, "model_eval_every": 50, "model_patience": (5.0,),
+                                "model_elites": (0.0, 5.0), "entropy_coef": (0.0, 0.005)}),
+        ("s10k-mlp-rounds5", 20, {**_SHORT, "model_policy_rounds": 5, "entropy_coef": (0.0, 0.005)}),
     ),
 }
 SEARCH_ARMS = tuple((f"{rnd}-{arm}", stages, overrides) for rnd, arms in SEARCH_ROUNDS.items()

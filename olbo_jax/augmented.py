@@ -280,6 +280,7 @@ def imagine(
     obs_bound: jax.Array | float = 0.0,
     unroll: int = 1,
     members: jax.Array | None = None,
+    num_members: jax.Array | int | None = None,
 ) -> tuple[Transition, jax.Array]:
     """Rollouts of ``pi~`` in ``M~``: the next state *is* the model's sample, all steps in one ``lax.scan``.
 
@@ -297,6 +298,8 @@ def imagine(
       members: ``[k]`` int, the members ``k`` is drawn from (the elites); ``None``: all. The member is drawn
         independently of ``pi~``'s parameters, so restricting the draw leaves the density the step takes
         as it is: the sampled member's Gaussian.
+      num_members: traced int, the draw takes the first ``num_members`` of ``members`` alone
+        (:func:`olbo_jax.dynamics.imagination.imagine_scan`).
     Returns:
       ``(Transition [B, T, ...], member [B, T] int32)``; ``done`` is 1 at the last step (a time limit).
     """
@@ -310,5 +313,5 @@ def imagine(
     return imagination.imagine_scan(
         next_state, pol.policy_fn, (params.policy, obs_norm), reward_fn, model_normaliser, start_obs, key,
         horizon=horizon, ensemble_size=ensemble_size, member_mode=member_mode, obs_bound=obs_bound,
-        keep_sample=True, unroll=unroll, members=members,
+        keep_sample=True, unroll=unroll, members=members, num_members=num_members,
     )

@@ -152,10 +152,6 @@ class Config:
     update_normaliser_every_stage: bool = _field(
         False, "recompute the model's input normaliser at every fit, not from the first stage's data alone (E.4.2)")
     # model quality against model exploitation (#85): dynamics.elite_members, dynamics.fitting._train_early_stopping
-    model_elites: int = _field(
-        0, "imagine with the k members of lowest held-out one-step loss after each stage's fit (PETS' and MBPO's "
-        "elites), at most ensemble-size: mb-trpo's imagined steps, their validation and olbo's warm start and joint "
-        "steps draw their members from them (0: all members)", range=_AT_LEAST_0)
     model_eval_every: int = _field(
         0, "early stopping of the model's fit: every N gradient steps each member's held-out loss is measured, its "
         "best params kept, and a member with more than model-patience evaluations in a row without improvement is "
@@ -295,6 +291,10 @@ class Config:
     model_patience: tuple[float, ...] = _sweepable(
         5.0, "model-eval-every: the evaluations in a row without a lower held-out loss a member tolerates before it "
         "is frozen (0: frozen at its first; MBPO: 5)", Range("a whole number >= 0", lambda v: v >= 0 and float(v).is_integer()))
+    model_elites: tuple[float, ...] = _sweepable(
+        0.0, "imagine with the k members of lowest held-out one-step loss after each stage's fit (PETS' and MBPO's "
+        "elites), at most ensemble-size: mb-trpo's imagined steps, their validation and olbo's warm start and joint "
+        "steps draw their members from them (0: all members; traced: a sweep over k is one program)", _COUNT)
 
     # host loop
     checkpoint_every: int = _field(1, "save a checkpoint every this many stages", range=_POSITIVE)
@@ -357,9 +357,9 @@ class Config:
 
     @property
     def uses_elites(self) -> bool:
-        """Imagination draws from ``model_elites`` members, not all (a static check; 0: all, the program
-        without the lever)."""
-        return self.model_elites > 0
+        """Some run imagines with ``model_elites`` members, not all (a static check; every run 0: all, the
+        program without the lever; a run of 0 beside one of k draws from all E members ranked)."""
+        return any(v != 0 for v in self.model_elites)
 
     @property
     def trpo_iters_per_round(self) -> int:
@@ -601,9 +601,9 @@ def validate(config: Config) -> None:
         top = max(getattr(config, name))
         _require(top <= most, name, f"at most {what} ({most}), the static maximum, got {top:g}")
     _require(
-        config.model_elites <= config.ensemble_size,
+        max(config.model_elites) <= config.ensemble_size,
         "model_elites",
-        f"at most ensemble-size ({config.ensemble_size}), got {config.model_elites}",
+        f"at most ensemble-size ({config.ensemble_size}), got {max(config.model_elites):g}",
     )
     _require(
         config.model_loss_horizon <= config.episode_length,
@@ -623,7 +623,8 @@ def _validate_algorithm(config: Config) -> None:
         "eval_with_collect", f"{config.algo} has no collection phase to evaluate in (it collects inside its TRPO steps)",
     )
     for name in ("model_elites", "model_eval_every"):
-        _require(spec.model or getattr(config, name) == 0, name, f"{config.algo} has no model")
+        value = getattr(config, name)
+        _require(spec.model or not any(value if isinstance(value, tuple) else (value,)), name, f"{config.algo} has no model")
     _require(
         spec.model or all(v == 0 for v in config.dg_coef),
         "dg_coef", f"the discrepancy loss needs a model-based algorithm, not {config.algo}",

@@ -64,7 +64,7 @@ def model_step(s: Setup, state: TrainState, hp: HParams, slots: tuple[jax.Array,
 
 
 def joint_step(s: Setup, state: TrainState, hp: HParams, start: jax.Array, key: jax.Array, policy_ref: pol.PolicyParams,
-               members: jax.Array | None = None):
+               ranked: phases.Elites | None = None):
     """OLBO's step of :func:`olbo_jax.policy_phases.imagined_iteration`: one TRPO step of ``pi~ = (pi, M)``
     jointly (appendix E.1) on a fresh batch of its own rollouts from ``start`` ``[B, obs_dim]``.
 
@@ -72,7 +72,7 @@ def joint_step(s: Setup, state: TrainState, hp: HParams, start: jax.Array, key: 
     the previous batch, the step, then the value function refitted to this batch (the linear baseline, or
     with ``value_fn`` mlp the MLP ``V``, its GAE bootstrapped at the imagined horizon:
     :func:`olbo_jax.policy_phases.refit`). ``policy_ref`` is ``pi_k``, the
-    centre of the optional neighbourhood ``d_KL(pi, pi_k) <= kl_radius`` of eq. (4.3). ``members``: the
+    centre of the optional neighbourhood ``d_KL(pi, pi_k) <= kl_radius`` of eq. (4.3). ``ranked``: the
     elites the rollouts draw their members from (``None``: all; :func:`joint_phase`).
     """
     params = augmented.AugmentedParams(state.policy, state.model.params, state.model_log_std)
@@ -80,7 +80,8 @@ def joint_step(s: Setup, state: TrainState, hp: HParams, start: jax.Array, key: 
     batch, member = augmented.imagine(
         params, state.obs_norm, normaliser, s.env.reward, start, key,
         horizon=s.config.imagine_horizon, member_mode=s.config.imagine_member, obs_bound=hp.imagine_obs_bound,
-        unroll=s.config.imagine_unroll, members=members,
+        unroll=s.config.imagine_unroll,
+        **({} if ranked is None else {"members": ranked.members, "num_members": ranked.count}),
     )
     features, values, adv, returns = policy_phases.advantages(s, state, hp, batch)
     new, trpo_state, info = augmented.trpo_step(
@@ -104,13 +105,13 @@ def joint_step(s: Setup, state: TrainState, hp: HParams, start: jax.Array, key: 
     return state, batch, info, metrics
 
 
-def joint_round(s: Setup, state: TrainState, hp: HParams, policy_ref, slots, members=None) -> tuple[TrainState, Metrics]:
+def joint_round(s: Setup, state: TrainState, hp: HParams, policy_ref, slots, ranked=None) -> tuple[TrainState, Metrics]:
     """``olbo_model_steps`` model-learning steps on real data, then ``olbo_trpo_steps`` joint TRPO steps (their
-    rollouts drawing from ``members``, the elites, where given)."""
+    rollouts drawing from ``ranked``'s elites, where given)."""
     state, losses = jax.lax.scan(
         lambda st, _: model_step(s, st, hp, slots), state, None, length=s.config.olbo_model_steps
     )
-    step = functools.partial(joint_step, policy_ref=policy_ref, members=members)
+    step = functools.partial(joint_step, policy_ref=policy_ref, ranked=ranked)
     state, m = jax.lax.scan(
         lambda st, _: policy_phases.imagined_iteration(s, st, hp, step), state, None, length=s.config.olbo_trpo_steps
     )
@@ -132,9 +133,9 @@ def joint_phase(s: Setup, state: TrainState, hp: HParams) -> tuple[TrainState, M
     eligible = dynamics.window_starts(state.buffer, s.dyn_config)
     slots = (jnp.nonzero(eligible, size=eligible.shape[0], fill_value=0)[0], jnp.maximum(eligible.sum(), 1))
     policy_ref = state.policy
-    members, elite_metrics = phases.elites(s, state, hp)
+    ranked, elite_metrics = phases.elites(s, state, hp)
     state, m = jax.lax.scan(
-        lambda st, _: joint_round(s, st, hp, policy_ref, slots, members), state, None, length=s.config.olbo_rounds
+        lambda st, _: joint_round(s, st, hp, policy_ref, slots, ranked), state, None, length=s.config.olbo_rounds
     )
     metrics = policy_phases.phase_metrics(m, (state.policy, state.model.params, state.model_log_std))
     if policy_phases.masks_steps(s):  # the warm start's key; the joint phase is neither limited nor validated

@@ -15,6 +15,7 @@ An algorithm without a model has :func:`skip` for phases 1 and 2: its policy pha
 from __future__ import annotations
 
 import functools
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -144,23 +145,36 @@ def model_norm_index(s: Setup, hp: HParams) -> jax.Array | None:
     return hp.model_loss if s.config.traced_model_loss else None
 
 
-def elites(s: Setup, state: TrainState, hp: HParams) -> tuple[jax.Array | None, Metrics]:
-    """The members imagination draws from, ``[model_elites]`` int32, and ``model_elite_holdout_loss``; with
-    ``model_elites`` 0, ``(None, {})``: every member, and the program without the lever.
+class Elites(NamedTuple):
+    """The members imagination draws from (:func:`elites`): ``members`` ``[E]`` int32, every member ranked by
+    held-out error, and ``count``, an int32 scalar: the first ``count`` are the elites (traced, so that runs
+    with different ``model_elites`` share one program)."""
 
-    PETS' and MBPO's elites (Chua et al. 2018; Janner et al. 2019): the ``model_elites`` members of lowest
+    members: jax.Array
+    count: jax.Array
+
+
+def elites(s: Setup, state: TrainState, hp: HParams) -> tuple[Elites | None, Metrics]:
+    """The members imagination draws from, and ``model_elite_holdout_loss``, their mean held-out loss; with
+    every run's ``model_elites`` 0, ``(None, {})``: every member, and the program without the lever.
+
+    PETS' and MBPO's elites (Chua et al. 2018; Janner et al. 2019): the ``hp.model_elites`` members of lowest
     held-out one-step loss (the run's loss norm; :func:`olbo_jax.dynamics.holdout_error`), ranked from the
-    model and buffer in ``state`` (a policy phase calls it once, after the stage's fit), ties by index
-    (:func:`olbo_jax.dynamics.elite_members`). Nothing is stored: the checkpointed state is the one without
-    the lever.
+    model and buffer in ``state`` (a policy phase calls it once, after its fit), ties by index
+    (:func:`olbo_jax.dynamics.elite_members`); a run of 0 beside runs of k draws from all ``E`` members,
+    ranked (the same distribution as without the lever, other bits). Nothing is stored: the checkpointed
+    state is the one without the lever.
     """
     if not s.config.uses_elites:
         return None, {}
     norm = model_norm_index(s, hp)
     errors = dynamics.holdout_error(state.model.params, state.model.normaliser, state.buffer, s.dyn_config,
                                     s.dyn_config.norm if norm is None else norm)
-    members = dynamics.elite_members(errors, s.config.model_elites)
-    return members, {"model_elite_holdout_loss": errors[members].mean()}
+    size = s.dyn_config.ensemble_size
+    members = dynamics.elite_members(errors, size)
+    count = jnp.where(hp.model_elites > 0, hp.model_elites, size).astype(jnp.int32)
+    chosen = jnp.where(jnp.arange(size) < count, errors[members], 0.0)  # a NaN error ranks last, unchosen
+    return Elites(members, count), {"model_elite_holdout_loss": chosen.sum() / count}
 
 
 def round_fit_steps(s: Setup) -> int:

@@ -33,7 +33,7 @@ from olbo_jax import policy as pol
 from olbo_jax import rollout
 from olbo_jax import trpo as trpo_lib
 from olbo_jax.config import HParams
-from olbo_jax.phases import all_finite, elites, mean_policy
+from olbo_jax.phases import Elites, all_finite, elites, mean_policy
 from olbo_jax.train_state import COUNTS, Metrics, Setup, TrainState, split
 
 
@@ -106,15 +106,16 @@ def _trpo_metrics(info: trpo_lib.TRPOInfo) -> Metrics:
 
 
 def policy_step(s: Setup, state: TrainState, hp: HParams, start: jax.Array, key: jax.Array,
-                members: jax.Array | None = None):
+                ranked: Elites | None = None):
     """MB-TRPO's step of :func:`imagined_iteration`: the policy's imagined batch ``[B, T, ...]`` from
-    ``start`` ``[B, obs_dim]`` (E.4.3), its members drawn from ``members`` (the elites, ``None``: all;
+    ``start`` ``[B, obs_dim]`` (E.4.3), its members drawn from ``ranked``'s elites (``None``: all;
     :func:`olbo_jax.phases.elites`), then :func:`batch_update` on it, its trajectories weighted by
     :func:`trajectory_weights`; ``-> (state, batch, TRPOInfo, metrics)``."""
     batch = dynamics.imagine(
         state.model.params, state.model.normaliser, pol.policy_fn, (state.policy, state.obs_norm),
         s.env.reward, start, key, horizon=s.config.imagine_horizon, member_mode=s.config.imagine_member,
-        obs_bound=hp.imagine_obs_bound, unroll=s.config.imagine_unroll, members=members,
+        obs_bound=hp.imagine_obs_bound, unroll=s.config.imagine_unroll,
+        **({} if ranked is None else {"members": ranked.members, "num_members": ranked.count}),
     )
     state, info, metrics = batch_update(s, state, hp, batch, real=False, weights=trajectory_weights(s, hp))
     return state, batch, info, metrics
@@ -237,10 +238,10 @@ def imagined_steps(s: Setup, state: TrainState, hp: HParams) -> tuple[TrainState
     batches of the elites (:func:`olbo_jax.phases.elites`, ranked here; all members without them), masked
     (:func:`masked_iterations`) or plain; ``-> (state, the metrics per iteration, leaves [iterations], the
     elites' metrics)``."""
-    members, elite_metrics = elites(s, state, hp)
-    step = policy_step if members is None else functools.partial(policy_step, members=members)
+    ranked, elite_metrics = elites(s, state, hp)
+    step = policy_step if ranked is None else functools.partial(policy_step, ranked=ranked)
     if masks_steps(s):
-        state, m = masked_iterations(s, state, hp, step=step, members=members)
+        state, m = masked_iterations(s, state, hp, step=step, ranked=ranked)
     else:
         state, m = jax.lax.scan(lambda st, _: imagined_iteration(s, st, hp, step), state, None,
                                 length=s.config.trpo_iters_per_round)
@@ -272,7 +273,7 @@ def masks_steps(s: Setup) -> bool:
 
 
 def masked_iterations(s: Setup, state: TrainState, hp: HParams, step=policy_step,
-                      members: jax.Array | None = None) -> tuple[TrainState, Metrics]:
+                      ranked: Elites | None = None) -> tuple[TrainState, Metrics]:
     """:func:`imagined_iteration`'s TRPO steps, stopped at the first of ``hp.trpo_step_limit`` steps applied
     (0: no limit) and a failed check of ME-TRPO's validation (with ``trpo_validate_every`` > 0,
     :func:`validation`); the metrics per iteration, as :func:`imagined_steps`'.
@@ -283,11 +284,11 @@ def masked_iterations(s: Setup, state: TrainState, hp: HParams, step=policy_step
     (a masked step, which under ``vmap`` is what any per-run stop costs; so is the key it drew: a run stopped
     after k steps ends the phase in the state a phase of k steps ends in), its KL and acceptance count as 0,
     and ``trpo_steps_taken`` is the fraction of the stage's steps that were applied. ``step`` is
-    :func:`imagined_iteration`'s, ``members`` the elites the validation scores (``None``: all).
+    :func:`imagined_iteration`'s, ``ranked`` the elites the validation scores (``None``: all).
     """
     length = s.config.trpo_iters_per_round
     limit = jnp.where(hp.trpo_step_limit > 0, hp.trpo_step_limit, length)
-    check, first = validation(s, state, hp, members)
+    check, first = validation(s, state, hp, ranked)
 
     def iteration(carry, i):
         st, last, stopped = carry
@@ -304,7 +305,7 @@ def masked_iterations(s: Setup, state: TrainState, hp: HParams, step=policy_step
     return state, m
 
 
-def validation(s: Setup, state: TrainState, hp: HParams, members: jax.Array | None = None):
+def validation(s: Setup, state: TrainState, hp: HParams, ranked: Elites | None = None):
     """ME-TRPO's validation (Kurutach et al. 2018, 4.2) as ``(check, first)``: ``check(st, i, last) ->
     (now, failed)`` after step ``i``, ``first`` the scores at the phase's start; with ``trpo_validate_every``
     0, a check that never fails and scores nothing.
@@ -317,8 +318,9 @@ def validation(s: Setup, state: TrainState, hp: HParams, members: jax.Array | No
     (``imagined_trajectories`` of them), from a key folded out of the run's, which the steps' draws do not
     see: a validation that never stops (fraction 0) trains what the phase trains without it.
 
-    With the elites (``members`` ``[k]``, :func:`olbo_jax.phases.elites`) only they are scored, and the
-    fraction is of them: the members the batches are imagined in are those the policy could exploit.
+    With the elites (``ranked``, :func:`olbo_jax.phases.elites`) the fraction is of them: the members the
+    batches are imagined in are those the policy could exploit. Every member is scored, in rank order, and
+    the first ``ranked.count`` counted (a traced count: one program for every run's).
     """
     every = s.config.trpo_validate_every
     if every == 0:
@@ -331,12 +333,18 @@ def validation(s: Setup, state: TrainState, hp: HParams, members: jax.Array | No
         return dynamics.member_returns(
             st.model.params, st.model.normaliser, mean_policy, (st.policy, st.obs_norm),
             s.env.reward, start, k_returns, horizon=s.config.imagine_horizon, obs_bound=hp.imagine_obs_bound,
-            members=members)
+            members=None if ranked is None else ranked.members)
+
+    def improved(now: jax.Array, last: jax.Array) -> jax.Array:  # the fraction of the (elite) members improving
+        up = (now > last).astype(jnp.float32)
+        if ranked is None:
+            return jnp.mean(up)
+        return jnp.sum(jnp.where(jnp.arange(up.shape[0]) < ranked.count, up, 0.0)) / ranked.count
 
     def check(st: TrainState, i: jax.Array, last: jax.Array):
         due = (i + 1) % every == 0  # the scan's index, the same in every run: a real branch under vmap
         now = jax.lax.cond(due, returns, lambda _: last, st)
-        return now, due & (jnp.mean((now > last).astype(jnp.float32)) < hp.trpo_validation_fraction)
+        return now, due & (improved(now, last) < hp.trpo_validation_fraction)
 
     return check, returns(state)
 

@@ -428,7 +428,7 @@ def test_the_search_chooses_at_200k_on_seeds_0_7_only_when_every_setting_finishe
     rows = se.arm_rows(root)
     # one row per arm and combination of its swept values (a tuple of several values is a traced sweep)
     settings = sum(math.prod(len(v) for v in o.values() if isinstance(v, tuple)) for _, _, o in jobs.SEARCH_ARMS)
-    assert settings == 4 + 2 + 2 + 2 + 2 + 2 + 2 + 2 and len(rows) == settings and all(r["finished"] for r in rows)
+    assert settings == 4 + 2 + 2 + 2 + 2 + 2 + 2 + 4 + 2 and len(rows) == settings and all(r["finished"] for r in rows)
     choice = se.choose(root)
     assert (choice["job"], choice["overrides"]["trpo_validation_fraction"]) == (best, [0.7])
     assert choice["overrides"]["trpo_iters_per_stage"] == 300 and choice["search"]["seeds"] == list(range(8))

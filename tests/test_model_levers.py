@@ -194,18 +194,19 @@ def test_elites_are_the_lowest_errors_ties_by_index_nan_last():
         dynamics.elite_members(errors, 0)
 
 
-def _members_of_scan(key, members, mode, batch=64, horizon=7, ensemble=5):
-    """The members :func:`dynamics.imagine_scan` draws (a model that ignores them)."""
+def _members_of_scan(key, members, mode, batch=64, horizon=7, ensemble=5, num_members=None):
+    """The members :func:`dynamics.imagine_scan` draws (a model that ignores them); ``num_members`` enters
+    the program traced."""
 
-    def run(key, members):
+    def run(key, members, num_members):
         _, drawn = dynamics.imagine_scan(
             lambda obs, action, member, k: obs + 0.0 * action.sum(-1, keepdims=True), lambda p, obs, k: obs[:, :1],
             None, lambda o, a, n: a[..., 0], dynamics.identity_normaliser(2, 1), jnp.zeros((batch, 2)), key,
             horizon=horizon, ensemble_size=ensemble, member_mode=mode, obs_bound=0.0, keep_sample=False,
-            members=members)
+            members=members, num_members=num_members)
         return drawn
 
-    return np.asarray(jax.jit(run)(key, members))
+    return np.asarray(jax.jit(run)(key, members, num_members))
 
 
 @pytest.mark.parametrize("mode", dynamics.MEMBER_MODES)
@@ -226,6 +227,10 @@ def test_imagination_draws_exactly_the_elites_and_without_them_the_draws_of_befo
     np.testing.assert_array_equal(_members_of_scan(key, None, mode), want)
     # the elites' draws are the same uniform indices, mapped through the elite set
     np.testing.assert_array_equal(drawn, np.asarray(elites)[_members_of_scan(key, None, mode, ensemble=2)])
+    # the traced count: every member ranked, the first 2 drawn, in one program for any count: the static draws
+    ranked = dynamics.elite_members(errors, 5)
+    np.testing.assert_array_equal(_members_of_scan(key, ranked, mode, num_members=jnp.int32(2)), drawn)
+    assert set(np.unique(_members_of_scan(key, ranked, mode, num_members=jnp.int32(4)))) == {0, 1, 3, 4}
 
 
 ENSEMBLE = 3
@@ -266,6 +271,36 @@ def test_the_policy_phase_imagines_in_the_elites_alone(fitted, validate):
     errors = dynamics.holdout_error(fitted.model.params, fitted.model.normaliser, fitted.buffer, dyn_config, "l1")
     assert np.isnan(float(errors[1]))
     np.testing.assert_allclose(m["model_elite_holdout_loss"], np.asarray(errors)[[0, 2]].mean(), rtol=1e-6)
+
+
+@pytest.mark.parametrize("validate", [0, 1])
+def test_a_traced_number_of_elites_is_the_static_one(fitted, validate):
+    """``--model-elites 0 2`` is one program whose second run is ``--model-elites 2``'s (every member
+    ranked, the first 2 drawn: the same draws), and whose first draws from every member, the poisoned one too."""
+    env = compiled_env("swimmer").env
+
+    def policy(elites):
+        config = cfg.make_config("swimmer", "l1-mb-trpo", "smoke", ensemble_size=ENSEMBLE, model_elites=elites,
+                                 trpo_validate_every=validate, trpo_validation_fraction=0.0 if validate else 0.7)
+        return config, stage.make_stage(config, env).policy
+
+    config, phase = policy((2,))
+    hp = jax.tree_util.tree_map(lambda x: x[0], cfg.stack_hparams(cfg.sweep_runs(config)))
+    static, m_static = jax.jit(phase)(fitted, hp)
+    config, phase = policy((0, 2))
+    hps = cfg.stack_hparams(cfg.sweep_runs(config))
+    assert np.asarray(hps.model_elites).tolist() == [0.0, 2.0]
+    states = jax.tree_util.tree_map(lambda x: jnp.stack([x, x]), fitted)
+    traced, m_traced = jax.jit(jax.vmap(phase))(states, hps)
+    assert not np.isfinite(float(m_traced["imagined_return"][0]))  # all members: the NaN one's steps too
+    second = jax.tree_util.tree_map(lambda x: x[1], (traced.policy, m_traced["imagined_return"],
+                                                     m_traced["model_elite_holdout_loss"]))
+    for a, b in zip(jax.tree_util.tree_leaves(second),
+                    jax.tree_util.tree_leaves((static.policy, m_static["imagined_return"],
+                                               m_static["model_elite_holdout_loss"]))):
+        # the vmapped program sums in another order, and 3 TRPO steps carry it (about 3e-5 on this CPU); a
+        # step on batches of other members moves the policy by about 1e-2
+        np.testing.assert_allclose(a, b, rtol=1e-3, atol=1e-4)
 
 
 def test_member_returns_score_the_given_members(fitted):

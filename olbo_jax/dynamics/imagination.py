@@ -71,6 +71,7 @@ def imagine(
     obs_bound: jax.Array | float = 0.0,
     unroll: int = 1,
     members: jax.Array | None = None,
+    num_members: jax.Array | int | None = None,
 ) -> Transition:
     """A batch of imagined trajectories through the ensemble, all ``horizon`` steps in one ``lax.scan``.
 
@@ -94,6 +95,7 @@ def imagine(
       unroll: static, the scan's unroll factor (:func:`imagine_scan`).
       members: ``[k]`` int, the members a trajectory may draw (the elites; :func:`imagine_scan`); ``None``:
         all ``E``.
+      num_members: traced int, draw from the first ``num_members`` of ``members`` alone (:func:`imagine_scan`).
     Returns:
       :class:`Transition` with leaves ``[B, T, ...]``; ``done`` is 1 at the last step (a time limit).
     """
@@ -110,7 +112,7 @@ def imagine(
     traj, _ = imagine_scan(
         next_state, policy_fn, policy_params, reward_fn, normaliser, start_obs, key, horizon=horizon,
         ensemble_size=ensemble_size, member_mode=member_mode, obs_bound=obs_bound, keep_sample=False, unroll=unroll,
-        members=members,
+        members=members, num_members=num_members,
     )
     return traj
 
@@ -167,6 +169,7 @@ def imagine_scan(
     keep_sample: bool,
     unroll: int = 1,
     members: jax.Array | None = None,
+    num_members: jax.Array | int | None = None,
 ) -> tuple[Transition, jax.Array]:
     """The imagined-rollout scan of every caller: :func:`imagine` (the ensemble's mean, or a fixed noise)
     and :func:`olbo_jax.augmented.imagine` (``pi~``'s own samples, appendix E.1).
@@ -187,7 +190,10 @@ def imagine_scan(
     ``members`` ``[k]`` int (``k`` static, e.g. the elites, :func:`olbo_jax.dynamics.elite_members`): each
     draw is ``members[j]``, ``j`` uniform in ``[0, k)`` from the same key, so the members a batch uses are
     exactly those ``k``; ``None`` draws uniformly over ``[0, ensemble_size)``, the numbers of every run
-    before the option, to the bit.
+    before the option, to the bit. ``num_members`` (a traced int in ``[1, k]``, with ``members``) draws
+    ``j`` in ``[0, num_members)`` instead: the first ``num_members`` of ``members``, e.g. of all ``E`` ranked
+    by held-out error, so that runs with different numbers of elites share one program; the bits are those
+    of ``members[:num_members]`` with a static count.
 
     Returns:
       ``(Transition [B, T, ...], member [B, T] int32)``; ``done`` is 1 at the last step (a time limit).
@@ -199,7 +205,7 @@ def imagine_scan(
     chex.assert_rank(start_obs, 2)
     batch = start_obs.shape[0]
     key_member, key_scan = jax.random.split(key)
-    choices = ensemble_size if members is None else members.shape[0]
+    choices = ensemble_size if members is None else members.shape[0] if num_members is None else num_members
     fixed_members = jax.random.randint(key_member, (batch,), 0, choices)
 
     def step(obs, xs):
