@@ -12,7 +12,9 @@ The search's arms are :data:`experiments.jobs.SEARCH_ROUNDS`: each arm is one pr
 * :func:`choose` compares settings only at exactly :data:`TARGET_STEPS` real steps (the final policy's
   evaluation, ``final_eval.jsonl``), and only once every arm under the root has finished every stage with
   every seed: a setting cut short, or one that lost a seed to unstable training, is not comparable and the
-  choice refuses to be made (a failed seed counts as not finished, not as a low score);
+  choice refuses to be made (a failed seed counts as not finished, not as a low score). An arm run again to
+  the end replaces its cut-short folder, which moves to ``<experiment>/replications/<card>-<date>/`` (kept,
+  never read by the choice or the tables: another sample, not more of one);
 * it writes the chosen setting, with its static and swept values, to the committed
   :data:`~experiments.jobs.CHOICE_FILE`, which the held-out jobs read (``h1000-heldout``), so the held-out
   job needs nothing a search job left on its machine;
