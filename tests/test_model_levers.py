@@ -25,7 +25,6 @@ from olbo_jax.dynamics import DynamicsConfig, FitHParams
 from olbo_jax.rollout import Transition
 
 from conftest import compiled_env
-from helpers import SMOKE, metrics, olbo
 
 OBS, ACT, T = 3, 2, 10
 A_TRUE = np.array([[0.9, 0.2, 0.0], [-0.2, 0.9, 0.1], [0.0, -0.1, 0.8]], np.float32)
@@ -334,23 +333,5 @@ def test_the_levers_need_a_model(field):
         cfg.make_config("swimmer", "mf-trpo", "smoke", **{field: 1})
 
 
-# ----------------------------------------------------------------------------------------------------------
-# a run with both
-# ----------------------------------------------------------------------------------------------------------
-
-
-def test_an_olbo_run_with_both_levers_finishes_with_finite_metrics(tmp_path):
-    """OLBO's smoke run: stage 0 its warm start (L1-MB-TRPO's phase), stage 1 its joint phase, both imagining in
-    the elite; two runs of the traced patience in one program."""
-    out = tmp_path / "run"
-    proc = olbo("train", *SMOKE, "--algo", "olbo", "--seeds", "0", "--ensemble-size", "3", "--model-elites", "2",
-                "--model-eval-every", "2", "--model-patience", "0", "5", "--out", str(out))
-    assert proc.returncode == 0, proc.stderr
-    rows = metrics(out)
-    assert len(rows) == 2 * 2  # 2 stages x 2 runs
-    assert {r["olbo_joint"] for r in rows} == {0.0, 1.0}
-    for r in rows:
-        for k in ("model_elite_holdout_loss", "model_steps_taken", "model_holdout_loss", "eval_return"):
-            assert np.isfinite(r[k]), (k, r)
-        assert 0.0 < r["model_steps_taken"] <= 1.0
-        assert r["model_elite_holdout_loss"] <= r["model_holdout_loss"] * (1 + 1e-6)  # the best 2 of 3
+# A run with both levers and SLBO's rounds, OLBO's and L1-MB-TRPO's, trains and resumes exactly:
+# tests/test_rounds.py::test_a_run_of_two_rounds_with_the_model_levers_trains_and_resumes

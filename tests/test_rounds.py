@@ -4,7 +4,7 @@ One round is the stage of before, to the bit, against the phases composed by han
 ``policy_phases.imagined_iteration``; R rounds take the stage's TRPO steps and ``R * ceil(S / R)`` model steps
 and equal R hand-composed rounds of ``dynamics.fit`` and TRPO iterations on the same key stream (each fit,
 then each step, splits the run's key); bad values are one line and exit status 2; MB-TRPO and OLBO runs of
-two rounds train, stay finite and resume to the uninterrupted run.
+two rounds, with the elites and early-stopped fits beside them, train, stay finite and resume to the uninterrupted run.
 """
 
 import math
@@ -167,45 +167,28 @@ def test_mf_trpo_s_refusal_exits_2_from_the_shell(tmp_path):
 
 
 @pytest.mark.parametrize("algo", ["l1-mb-trpo", "olbo"])
-def test_a_run_of_two_rounds_trains_and_resumes_to_the_uninterrupted_run(tmp_path, algo):
-    """Smoke OLBO warms up at stage 0 (two rounds) and is joint at stage 1 (no rounds: their metrics 0)."""
-    args = (*SMOKE, "--algo", algo, "--seeds", "0", "--trpo-iters-per-stage", "4", "--model-policy-rounds", "2")
-    full, part = tmp_path / "full", tmp_path / "part"
-    proc = olbo("train", *args, "--out", str(full))
-    assert proc.returncode == 0, proc.stderr
-    rows = metrics(full)
-    assert [r["stage"] for r in rows] == [0, 1]
-    for row in rows:
-        assert not failures(row), row
-        assert all(math.isfinite(v) for v in row.values() if isinstance(v, float)), row
-    joint = [r.get("olbo_joint", 0.0) for r in rows]
-    assert joint == ([0.0, 1.0] if algo == "olbo" else [0.0, 0.0])
-    for row, j in zip(rows, joint):
-        assert (row["model_holdout_loss_last_round"] > 0) == (j == 0.0), row
-    assert olbo("train", *args, "--stages", "1", "--out", str(part)).returncode == 0
-    proc = olbo("train", *args, "--stages", "2", "--out", str(part), "--resume")
-    assert proc.returncode == 0, proc.stderr
-    assert "resuming after stage 1" in proc.stderr
-    assert without_times(metrics(part)) == without_times(rows)
-
-
-def test_rounds_with_the_elites_and_early_stopping_train_and_resume(tmp_path):
-    """The three levers of the model together (#85's search combines them): each round ranks its elites and
-    each round's fit stops early; the run is finite and resumes to the uninterrupted run."""
-    args = (*SMOKE, "--seeds", "0", "--trpo-iters-per-stage", "4", "--model-policy-rounds", "2",
+def test_a_run_of_two_rounds_with_the_model_levers_trains_and_resumes(tmp_path, algo):
+    """Two rounds with the model levers of #85 beside them (2 elites of 3, each fit stopped early, the
+    patience traced over 0 and 5: two runs of one program): every row finite, each round ranking its elites
+    and stopping its fits; smoke OLBO warms up at stage 0 (two rounds) and is joint at stage 1 (no rounds:
+    their metrics 0, its rollouts in the elites); a run of 1 stage resumed to 2 is the uninterrupted run."""
+    args = (*SMOKE, "--algo", algo, "--seeds", "0", "--trpo-iters-per-stage", "4", "--model-policy-rounds", "2",
             "--ensemble-size", "3", "--model-elites", "2", "--model-eval-every", "2", "--model-patience", "0", "5")
     full, part = tmp_path / "full", tmp_path / "part"
     proc = olbo("train", *args, "--out", str(full))
     assert proc.returncode == 0, proc.stderr
     rows = metrics(full)
-    assert len(rows) == 2 * 2  # 2 stages x 2 values of the traced patience
+    assert sorted((r["stage"], r["model_patience"]) for r in rows) == [(0, 0.0), (0, 5.0), (1, 0.0), (1, 5.0)]
     for row in rows:
         assert not failures(row), row
-        for k in ("model_elite_holdout_loss", "model_steps_taken", "model_holdout_loss_last_round", "eval_return"):
-            assert math.isfinite(row[k]), (k, row)
+        assert all(math.isfinite(v) for v in row.values() if isinstance(v, float)), row
         assert 0.0 < row["model_steps_taken"] <= 1.0
         assert row["model_elite_holdout_loss"] <= row["model_holdout_loss"] * (1 + 1e-6)  # the best 2 of 3
+        joint = row.get("olbo_joint", 0.0)
+        assert joint == (float(row["stage"] == 1) if algo == "olbo" else 0.0)
+        assert (row["model_holdout_loss_last_round"] > 0) == (joint == 0.0), row
     assert olbo("train", *args, "--stages", "1", "--out", str(part)).returncode == 0
     proc = olbo("train", *args, "--stages", "2", "--out", str(part), "--resume")
     assert proc.returncode == 0, proc.stderr
+    assert "resuming after stage 1" in proc.stderr
     assert without_times(metrics(part)) == without_times(rows)
