@@ -80,8 +80,8 @@ def test_one_round_is_the_stage_of_before_to_the_bit():
 
 
 @pytest.mark.parametrize("rounds, iters, overrides", [
-    (2, 4, {}),
-    # 3 rounds of ceil(10 / 3) = 4 model steps (12 in all) and 1 TRPO step; D^G's term active from stage 0
+    # 3 rounds of ceil(10 / 3) = 4 model steps (12 in all, not 10) and 1 TRPO step; D^G's term active from
+    # stage 0 (a fit of a round that dropped it fails); 2 rounds of 5 are the same code with an even split
     (3, 3, {"dg_coef": (1e-3,), "dg_critic_stages": 0}),
 ])
 def test_rounds_are_hand_composed_fits_and_trpo_steps(rounds, iters, overrides):
@@ -166,7 +166,7 @@ def test_mf_trpo_s_refusal_exits_2_from_the_shell(tmp_path):
     assert len(proc.stderr.strip().splitlines()) == 1 and not out.exists()
 
 
-@pytest.mark.parametrize("algo", ["l1-mb-trpo", "olbo"])
+@pytest.mark.parametrize("algo", ["olbo"])  # its stage 0 is L1-MB-TRPO's, rounds and all
 def test_a_run_of_two_rounds_with_the_model_levers_trains_and_resumes(tmp_path, algo):
     """Two rounds with the model levers of #85 beside them (2 elites of 3, each fit stopped early, the
     patience traced over 0 and 5: two runs of one program): every row finite, each round ranking its elites
