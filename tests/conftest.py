@@ -11,6 +11,20 @@ import os
 import shutil
 import tempfile
 
+# XLA's CPU compiler at its cheapest settings for the tests' programs, which are small and run briefly:
+# compiling, not running, is most of the suite's time (on a 2-core CPU, 1,340 of 1,890 worker-seconds were
+# XLA's backend compile at its defaults; these settings cut the suite from 994 s to 412 s). The arithmetic
+# stays IEEE float32 (no fast math); only the instruction selection and fusion change, which move results by
+# rounding, as another CPU does. They are set before JAX starts its backend, so subprocesses the tests start
+# inherit them; helpers.cpu_fingerprint names them, so bits pinned under them are compared only under them.
+# OLBO_TEST_XLA_DEFAULTS=1 runs the tests at XLA's own defaults (what `olbo` itself runs with).
+TEST_XLA_FLAGS = ("--xla_backend_optimization_level=0", "--xla_llvm_disable_expensive_passes=true",
+                  "--xla_cpu_use_fusion_emitters=false")
+if os.environ.get("OLBO_TEST_XLA_DEFAULTS") != "1":
+    _given = os.environ.get("XLA_FLAGS", "").split()
+    _names = {flag.split("=", 1)[0] for flag in _given}
+    os.environ["XLA_FLAGS"] = " ".join([*_given, *(f for f in TEST_XLA_FLAGS if f.split("=", 1)[0] not in _names)])
+
 import jax
 import pytest
 

@@ -80,11 +80,13 @@ def shared_sweep(config):
 PINNED = Path(__file__).parent / "data" / "pinned"
 
 # What a stage-0 row computes before training amplifies rounding: the data of the initial policy
-# (``train_return``) and the model fitted on it (its losses). Across CPUs they agree to a relative
-# PRE_TRAINING_RTOL. Measured on the seven pinned runs, pins written on an AVX2 CPU (x86-64, jax 0.10.2):
-# on an AVX-512 CPU at most 2.0e-4 (noisy-halfcheetah's train_return: its contacts amplify the first
-# actions' last bits over an episode), the swimmer runs at most 3e-7; with XLA limited to AVX
-# (``--xla_cpu_max_isa=AVX``) at most 1.0e-4. 2e-3 leaves a margin of 10 over the largest.
+# (``train_return``) and the model fitted on it (its losses). Across CPUs and compile settings they agree to
+# a relative PRE_TRAINING_RTOL. Measured on the seven pinned runs, pins written at the tests' XLA settings
+# (conftest's TEST_XLA_FLAGS) on an AVX-512 CPU (x86-64, jax 0.10.2): against XLA's defaults on an AVX2 CPU
+# at most 2.6e-4 (noisy-halfcheetah's train_return: its contacts amplify the first actions' last bits over
+# an episode), against XLA's defaults on the same CPU 5.9e-5, with XLA limited to AVX
+# (``--xla_cpu_max_isa=AVX``) 0; between XLA's defaults on the AVX2 and the AVX-512 CPU 2.0e-4, with XLA
+# limited to AVX 1.0e-4. 2e-3 leaves a margin of 7 over the largest.
 PRE_TRAINING = ("train_return", "model_holdout_loss_before", "model_train_loss", "model_holdout_loss")
 PRE_TRAINING_RTOL = 2e-3
 
@@ -97,9 +99,19 @@ def xla_max_isa() -> str | None:
     return None
 
 
+def xla_compile_flags() -> list[str]:
+    """The ``XLA_FLAGS`` that change how XLA's CPU backend compiles (optimisation level, fusion, passes; the
+    tests' own are conftest's ``TEST_XLA_FLAGS``), sorted; the instruction-set limit and the host device
+    count, which change no single device's program, are left to :func:`xla_max_isa` and out."""
+    return sorted(flag for flag in os.environ.get("XLA_FLAGS", "").split()
+                  if flag.startswith(("--xla_backend", "--xla_llvm", "--xla_cpu"))
+                  and not flag.startswith("--xla_cpu_max_isa="))
+
+
 def cpu_fingerprint() -> dict:
     """What decides XLA's CPU arithmetic to the bit: jax and jaxlib versions, the machine, its vector units
-    (and the instruction set XLA is limited to, where ``XLA_FLAGS`` limits it)."""
+    (and the instruction set XLA is limited to, where ``XLA_FLAGS`` limits it, and the compile flags of
+    :func:`xla_compile_flags`)."""
     import platform
 
     import jax
@@ -117,6 +129,8 @@ def cpu_fingerprint() -> dict:
                    "vector": sorted(flags & {"avx", "avx2", "fma", "avx512f", "avx512bw", "avx512_bf16", "amx_bf16"})}
     if xla_max_isa():
         fingerprint["xla_cpu_max_isa"] = xla_max_isa()
+    if xla_compile_flags():
+        fingerprint["xla_flags"] = xla_compile_flags()
     return fingerprint
 
 
@@ -151,7 +165,8 @@ def _must_hold(name: str, got: dict, want: dict) -> None:
 def assert_pinned(name: str, rows: list[dict]) -> None:
     """``rows`` (time fields dropped) against ``tests/data/pinned/<name>.json``.
 
-    The file was written by this code's predecessor (``OLBO_PIN=write`` rewrites it). Where the CPU
+    The file was written by this code's predecessor, at the tests' XLA settings (``OLBO_PIN=write``
+    rewrites it). Where the CPU
     fingerprint (:func:`cpu_fingerprint`) is the file's, every metric must equal it to the bit: a
     refactoring that keeps behaviour keeps every number. Elsewhere XLA vectorises and fuses differently, and
     training amplifies the rounding (an AVX2 pin against AVX arithmetic: stage 1's eval_return moves by up to

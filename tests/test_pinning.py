@@ -73,3 +73,20 @@ def test_the_fingerprint_names_an_xla_isa_limit(monkeypatch):
     assert helpers.cpu_fingerprint()["xla_cpu_max_isa"] == "AVX"
     monkeypatch.setenv("XLA_FLAGS", "")
     assert "xla_cpu_max_isa" not in helpers.cpu_fingerprint()
+
+
+def test_the_fingerprint_names_the_compile_flags_and_bits_pinned_under_other_flags_are_not_compared(monkeypatch):
+    """The tests' own compile flags (conftest's ``TEST_XLA_FLAGS``) are in the fingerprint, in any order; a
+    pin written under other flags is checked by what must hold, not to the bit."""
+    from conftest import TEST_XLA_FLAGS
+
+    monkeypatch.setenv("XLA_FLAGS", " ".join(["--xla_force_host_platform_device_count=4", *reversed(TEST_XLA_FLAGS)]))
+    assert helpers.cpu_fingerprint()["xla_flags"] == sorted(TEST_XLA_FLAGS)
+    monkeypatch.setenv("XLA_FLAGS", "--xla_force_host_platform_device_count=4")
+    assert "xla_flags" not in helpers.cpu_fingerprint()
+    name = "smoke-swimmer-olbo"
+    pinned = json.loads((PINNED / f"{name}.json").read_text())
+    rows = copy.deepcopy(pinned["rows"])
+    rows[-1]["eval_return"] = math.nextafter(rows[-1]["eval_return"], math.inf)
+    monkeypatch.setattr(helpers, "cpu_fingerprint", lambda: {**pinned["fingerprint"], "xla_flags": ["--xla_cpu_other"]})
+    helpers.assert_pinned(name, rows)

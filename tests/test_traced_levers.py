@@ -55,7 +55,10 @@ def test_a_step_limit_leaves_the_state_where_a_phase_of_as_many_steps_does(fitte
     assert float(m["trpo_steps_taken"]) == pytest.approx(2 / 5)
     assert "trpo_steps_taken" not in m_plain  # the defaults run the plain scan
     _assert_trees_close(limited.policy, plain.policy)
-    _assert_trees_close(limited.baseline, plain.baseline, rtol=1e-4, atol=1e-5)
+    # the baseline's coefficients solve a ridge regression on features as unlike as o^2, t^3 and 1, which
+    # amplifies the two programs' rounding: norm-wise they differed by 1.1e-3 at the tests' XLA settings
+    # (conftest; 0 at XLA's defaults), a step more or fewer moves them by 4x their norm
+    assert np.linalg.norm(limited.baseline - plain.baseline) <= 1e-2 * np.linalg.norm(plain.baseline)
     np.testing.assert_array_equal(limited.key, plain.key)
     assert int(limited.trpo_state.count) == int(plain.trpo_state.count) == 2
     # dropped steps count as KL 0: the mean over 5 of the 2 applied

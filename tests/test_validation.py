@@ -62,8 +62,11 @@ def test_a_validation_that_never_stops_trains_what_the_phase_trains_without_it(f
     phase, hp = _policy_phase(4, trpo_validate_every=1, trpo_validation_fraction=0.0)
     validated, m = phase(fitted, hp)
     assert float(m["trpo_steps_taken"]) == 1.0
+    # two programs of the same steps round differently: after 4 TRPO steps (CG and a line search each) the
+    # weights (up to 0.17) differed by 6.4e-6 at most at the tests' XLA settings (conftest; 0 at XLA's
+    # defaults); a step fewer moves them by 0.096
     for a, b in zip(jax.tree_util.tree_leaves(plain.policy), jax.tree_util.tree_leaves(validated.policy)):
-        np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-7)
+        np.testing.assert_allclose(a, b, rtol=1e-5, atol=5e-5)
     assert int(validated.trpo_state.count) == int(plain.trpo_state.count)
 
 
