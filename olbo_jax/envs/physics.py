@@ -204,6 +204,11 @@ def per_world(flat_fn: Callable[..., tuple[jax.Array, ...]]) -> Callable[..., tu
 # --- the engines --------------------------------------------------------------------------------------
 
 
+def _smooth(m: mjx.Model, d: mjx.Data) -> mjx.Data:
+    """MJX's kinematics, COM positions and COM velocities of ``d``'s ``qpos, qvel``."""
+    return mjx.com_vel(m, mjx.com_pos(m, mjx.kinematics(m, d)))
+
+
 class JaxEngine:
     """MJX's JAX implementation; the env state is the whole ``mjx.Data`` (as brax's MJX pipeline keeps it)."""
 
@@ -216,6 +221,12 @@ class JaxEngine:
         self.bodies = [int(b) for b in bodies]
         self._roots = [int(m.body_rootid[b]) for b in self.bodies]
         self._data0 = mjx.make_data(self.mjx_model, device=device)
+        # a physics substep and the smooth stages, each jitted on its own so that JAX traces MJX's code once
+        # per engine, not once per program that steps it (each rollout's collect, a test's reference): it
+        # was most of the 2-3 s a collect took to trace on a CPU. XLA inlines the calls, so the compiled
+        # program is the one the code would make inline.
+        self._substep = jax.jit(functools.partial(mjx.step, self.mjx_model))
+        self._smooth = jax.jit(functools.partial(_smooth, self.mjx_model))
 
     def _refresh(self, d: mjx.Data, bad: jax.Array) -> tuple[mjx.Data, Kinematics]:
         """Positions and COM velocities of the current ``qpos, qvel``.
@@ -223,8 +234,7 @@ class JaxEngine:
         After ``mjx.step`` the kinematic quantities still belong to the start of the last substep (as after
         ``mj_step`` on the CPU). Only the three cheap smooth stages run here, not collision or the solver.
         """
-        m = self.mjx_model
-        d = mjx.com_vel(m, mjx.com_pos(m, mjx.kinematics(m, d)))
+        d = self._smooth(d)
         com_vel = com_velocities(d.cvel, d.xipos, d.subtree_com, self.bodies, self._roots)
         return d, Kinematics(d.qpos, d.qvel, com_vel, bad)
 
@@ -232,8 +242,7 @@ class JaxEngine:
         return self._refresh(self._data0.replace(qpos=qpos, qvel=qvel), jnp.zeros((), jnp.float32))
 
     def step(self, d: mjx.Data, ctrl: jax.Array) -> tuple[mjx.Data, Kinematics]:
-        m = self.mjx_model
-        d = jax.lax.fori_loop(0, self.n_frames, lambda _, x: mjx.step(m, x), d.replace(ctrl=ctrl))
+        d = jax.lax.fori_loop(0, self.n_frames, lambda _, x: self._substep(x), d.replace(ctrl=ctrl))
         bad = unstable(d.qpos, d.qvel, d.qacc)
         # an unstable world restarts from the model's initial state, as C MuJoCo's does
         d = jax.tree_util.tree_map(lambda a, b: jnp.where(bad > 0, a, b), self._data0.replace(ctrl=ctrl), d)
