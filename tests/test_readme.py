@@ -52,7 +52,6 @@ def _check(command: str, tmp_path: Path) -> None:
     """Runs what is cheap to run, parses the rest with the program's own parser (and builds the config a
     train command would train), so an option the README names that the code lacks fails here."""
     import shlex
-    import sys
     import tomllib
 
     from olbo_jax import cli
@@ -88,11 +87,21 @@ def _check(command: str, tmp_path: Path) -> None:
         return
     if module == "olbo_jax":
         return _check(shlex.join(["olbo", *words[3:]]), tmp_path) if words[3:] else None
-    helptext = subprocess.run([sys.executable, "-m", module, "--help"], capture_output=True, text=True,
-                              cwd=README.parent, timeout=300)
-    assert helptext.returncode == 0, helptext.stderr
+    # the module's own parser, in this process (a process per module cost seconds of imports each)
+    import contextlib
+    import importlib
+    import io
+
+    out = io.StringIO()
+    try:
+        with contextlib.redirect_stdout(out):
+            importlib.import_module(module).main(["--help"])
+    except SystemExit as done:  # argparse's --help
+        assert done.code in (0, None), (command, done.code)
+    else:
+        raise AssertionError(f"{module} --help did not stop at its help")
     for option in (w for w in words[3:] if w.startswith("--")):
-        assert option in helptext.stdout, (command, option)
+        assert option in out.getvalue(), (command, option)
 
 
 def test_every_command_the_readme_shows_is_one_the_code_takes(tmp_path, monkeypatch):

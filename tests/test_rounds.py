@@ -118,9 +118,12 @@ def test_rounds_are_hand_composed_fits_and_trpo_steps(rounds, iters, overrides):
     np.testing.assert_allclose(m["model_holdout_loss_last_round"], fits[-1]["holdout_loss_mean"], rtol=1e-5)
     np.testing.assert_allclose(m["model_train_loss_last_round"], fits[-1]["train_loss_mean"], rtol=1e-5)
     np.testing.assert_allclose(m["trpo_kl"], np.mean(kls), rtol=1e-4, atol=1e-8)
-    if s.use_dg:  # the term moves the model: a later round's fit without it would fail the comparison
-        without, _, _ = jax.jit(reference, static_argnums=2)(state, hp, False)
-        pairs = zip(jax.tree_util.tree_leaves(want.model.params), jax.tree_util.tree_leaves(without.model.params))
+    if s.use_dg:  # the term moves the model: the first round's fit without it lands elsewhere, so a phase
+        # that dropped the term would fail the comparison above (one fit each, not a second reference)
+        first = jax.jit(lambda st, hp, dg: _fit(s, st, hp, per_round, phases.dg_extra_loss(s, st, hp) if dg else None)[0],
+                        static_argnums=2)
+        with_term, without = first(state, hp, True), first(state, hp, False)
+        pairs = zip(jax.tree_util.tree_leaves(with_term.model.params), jax.tree_util.tree_leaves(without.model.params))
         assert not all(np.allclose(x, y, rtol=1e-3, atol=1e-5) for x, y in pairs)
 
 
