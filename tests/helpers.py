@@ -24,10 +24,14 @@ def olbo(*args: str, env: dict | None = None, timeout: float = 600, process: boo
     ``olbo_jax.train.sweep_for``) unless ``env`` is given or ``process`` asks for a real process: what a
     user's shell sees (signals, environment variables such as ``XLA_FLAGS``, exit status from the shell).
     An exception that escapes ``main`` is status 1 with its traceback on stderr, as in a process.
+    ``XLA_FLAGS`` in ``env`` are added to this process's (the tests' compile settings, conftest), not put
+    in their place.
     """
     if env is None and not process:
         return _in_process(args)
     full_env = {**os.environ, **(env or {})}
+    if env and "XLA_FLAGS" in env:
+        full_env["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} {env['XLA_FLAGS']}".strip()
     return subprocess.run(
         [sys.executable, "-m", "olbo_jax", *args], capture_output=True, text=True, env=full_env, timeout=timeout
     )

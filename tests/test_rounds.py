@@ -169,13 +169,13 @@ def test_mf_trpo_s_refusal_exits_2_from_the_shell(tmp_path):
     assert len(proc.stderr.strip().splitlines()) == 1 and not out.exists()
 
 
-@pytest.mark.parametrize("algo", ["olbo"])  # its stage 0 is L1-MB-TRPO's, rounds and all
-def test_a_run_of_two_rounds_with_the_model_levers_trains_and_resumes(tmp_path, algo):
+def test_a_run_of_two_rounds_with_the_model_levers_trains_and_resumes(tmp_path):
     """Two rounds with the model levers of #85 beside them (2 elites of 3, each fit stopped early, the
     patience traced over 0 and 5: two runs of one program): every row finite, each round ranking its elites
     and stopping its fits; smoke OLBO warms up at stage 0 (two rounds) and is joint at stage 1 (no rounds:
-    their metrics 0, its rollouts in the elites); a run of 1 stage resumed to 2 is the uninterrupted run."""
-    args = (*SMOKE, "--algo", algo, "--seeds", "0", "--trpo-iters-per-stage", "4", "--model-policy-rounds", "2",
+    their metrics 0, its rollouts in the elites); a run of 1 stage resumed to 2 is the uninterrupted run.
+    OLBO's stage 0 is L1-MB-TRPO's, rounds and all."""
+    args = (*SMOKE, "--algo", "olbo", "--seeds", "0", "--trpo-iters-per-stage", "4", "--model-policy-rounds", "2",
             "--ensemble-size", "3", "--model-elites", "2", "--model-eval-every", "2", "--model-patience", "0", "5")
     full, part = tmp_path / "full", tmp_path / "part"
     proc = olbo("train", *args, "--out", str(full))
@@ -187,9 +187,8 @@ def test_a_run_of_two_rounds_with_the_model_levers_trains_and_resumes(tmp_path, 
         assert all(math.isfinite(v) for v in row.values() if isinstance(v, float)), row
         assert 0.0 < row["model_steps_taken"] <= 1.0
         assert row["model_elite_holdout_loss"] <= row["model_holdout_loss"] * (1 + 1e-6)  # the best 2 of 3
-        joint = row.get("olbo_joint", 0.0)
-        assert joint == (float(row["stage"] == 1) if algo == "olbo" else 0.0)
-        assert (row["model_holdout_loss_last_round"] > 0) == (joint == 0.0), row
+        assert row["olbo_joint"] == float(row["stage"] == 1)
+        assert (row["model_holdout_loss_last_round"] > 0) == (row["olbo_joint"] == 0.0), row
     assert olbo("train", *args, "--stages", "1", "--out", str(part)).returncode == 0
     proc = olbo("train", *args, "--stages", "2", "--out", str(part), "--resume")
     assert proc.returncode == 0, proc.stderr

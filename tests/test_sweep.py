@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import json
-import os
 
 import numpy as np
 import pytest
@@ -84,7 +83,7 @@ def test_four_host_devices_give_the_curves_of_one(tmp_path, smoke_run):
     out = tmp_path / "sharded"
     proc = olbo(
         "train", *SMOKE, "--algo", "l1-mb-trpo", "--seeds", "3", "2", "1", "0", "--out", str(out),
-        env={"XLA_FLAGS": f"{os.environ.get('XLA_FLAGS', '')} --xla_force_host_platform_device_count=4"},  # the tests' own kept
+        env={"XLA_FLAGS": "--xla_force_host_platform_device_count=4"},
     )
     assert proc.returncode == 0, proc.stderr
     assert "4 run(s) on 4 cpu device(s)" in proc.stderr
